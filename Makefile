@@ -1,0 +1,40 @@
+# Two commands on a fresh machine: `make demo` and `make test`. Both set the machine up first.
+SHELL := /bin/bash
+VENV  ?= .venv
+PY    := $(VENV)/bin/python
+STAMP := $(VENV)/.setup-done
+
+.PHONY: setup demo test test-fast lint bench clean
+
+setup: $(STAMP)
+
+$(STAMP): requirements.txt setup.py
+	@if ! ldconfig -p 2>/dev/null | grep -q libusb-1.0.so.0; then \
+	  echo "installing Debian's libusb-1.0-0 (open3d needs it)"; \
+	  (apt-get update -qq && apt-get install -y -qq libusb-1.0-0) >/dev/null || \
+	  { echo "could not install libusb-1.0-0 (run as root or: sudo apt-get install libusb-1.0-0)"; exit 1; }; \
+	fi
+	@test -x $(PY) || python3 -m venv $(VENV)
+	$(PY) -m pip install -q --upgrade pip
+	$(PY) -m pip install -q -r requirements.txt
+	$(PY) -m pip install -q --no-deps --no-build-isolation -e .
+	@touch $(STAMP)
+
+demo: setup
+	$(PY) -m deep_pe_ros.ros.demo --pairs 10
+
+lint: setup
+	$(VENV)/bin/ruff check deep_pe_ros test launch_configs setup.py
+
+test: setup
+	$(VENV)/bin/ruff check deep_pe_ros test launch_configs setup.py
+	$(VENV)/bin/pytest -q test
+
+test-fast: setup
+	$(VENV)/bin/pytest -q -m "not ros and not slow" test
+
+bench: setup
+	$(VENV)/bin/deep-pe bench --data datasets/test/indoor_hi datasets/test/indoor_lo datasets/test/outdoor --out benchmarks/latest
+
+clean:
+	rm -rf build install log .pytest_cache

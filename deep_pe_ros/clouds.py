@@ -1,0 +1,114 @@
+"""Loading point clouds from files, cleaning them, and voxel down-sampling."""
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Optional
+
+import numpy as np
+
+from .structures import Cloud
+
+SUFFIXES = (".ply", ".pcd", ".npy", ".npz", ".bin", ".txt", ".xyz")
+
+
+class CloudError(ValueError):
+    """A cloud that cannot be used (missing, unknown format, empty, degenerate)."""
+
+
+def clean(points: np.ndarray, what: str = "cloud") -> np.ndarray:
+    """Keep finite rows of an (N, ≥3) array as float32 xyz; refuse empty or degenerate clouds."""
+    pts = np.asarray(points)
+    if pts.ndim != 2 or pts.shape[1] < 3:
+        raise CloudError(f"{what}: expected an N×3 array (or more columns), got shape {pts.shape}")
+    if not np.issubdtype(pts.dtype, np.number):
+        raise CloudError(f"{what}: point array is not numeric ({pts.dtype})")
+    pts = pts[:, :3].astype(np.float64, copy=False)
+    pts = pts[np.isfinite(pts).all(axis=1)]
+    if len(pts) == 0:
+        raise CloudError(f"{what}: no finite points")
+    return pts.astype(np.float32)
+
+
+def check_extent(points: np.ndarray, voxel_size: float, what: str = "cloud") -> None:
+    """A cloud needs at least a few voxels of 3-D extent for features and poses to mean anything."""
+    if len(points) < 3:
+        raise CloudError(f"{what}: only {len(points)} point(s)")
+    extent = points.max(axis=0) - points.min(axis=0)
+    if np.count_nonzero(extent > voxel_size) < 2:
+        raise CloudError(f"{what}: degenerate (extent {np.round(extent, 4).tolist()} m at voxel {voxel_size} m)")
+
+
+def _load_pcd(path: Path) -> np.ndarray:
+    import open3d as o3d
+
+    pc = o3d.io.read_point_cloud(str(path))
+    return np.asarray(pc.points)
+
+
+def load(path: str | Path, frame: str = "", key: Optional[str] = None) -> Cloud:
+    """Load ``.ply``, ``.pcd``, ``.npy``/``.npz`` (N×3+, first three columns xyz), KITTI ``.bin`` or text."""
+    p = Path(path)
+    if not p.exists():
+        raise CloudError(f"{p}: no such file")
+    if p.is_dir():
+        raise CloudError(f"{p}: is a directory, not a point cloud file")
+    suffix = p.suffix.lower()
+    try:
+        if suffix in (".ply", ".pcd"):
+            pts = _load_pcd(p)
+            if len(pts) == 0:
+                raise CloudError(f"{p}: no points could be read (empty or not a valid {suffix} file)")
+        elif suffix == ".npy":
+            pts = np.load(p, allow_pickle=False)
+        elif suffix == ".npz":
+            with np.load(p, allow_pickle=False) as z:
+                names = list(z.keys())
+                name = key or next((n for n in ("points", "xyz", "src", "pcd") if n in names),
+                                   names[0] if names else None)
+                if name is None or name not in names:
+                    raise CloudError(f"{p}: no array {key or 'points'} (has {names})")
+                pts = z[name]
+        elif suffix == ".bin":
+            raw = np.fromfile(p, dtype=np.float32)
+            if raw.size == 0 or raw.size % 4:
+                raise CloudError(f"{p}: KITTI .bin size {raw.size * 4} B is not a multiple of 16 (x y z i float32)")
+            pts = raw.reshape(-1, 4)
+        elif suffix in (".txt", ".xyz"):
+            pts = np.loadtxt(p, ndmin=2)
+        else:
+            raise CloudError(f"{p}: unknown point cloud format {suffix or '(none)'} (use {', '.join(SUFFIXES)})")
+    except CloudError:
+        raise
+    except Exception as exc:  # a corrupt file: report it in one line
+        raise CloudError(f"{p}: cannot read ({type(exc).__name__}: {exc})") from None
+    return Cloud(points=clean(pts, str(p)), frame=frame or p.stem)
+
+
+def save(path: str | Path, points: np.ndarray) -> None:
+    p = Path(path)
+    suffix = p.suffix.lower()
+    if suffix == ".npy":
+        np.save(p, np.asarray(points, np.float32))
+    elif suffix == ".npz":
+        np.savez_compressed(p, points=np.asarray(points, np.float32))
+    elif suffix == ".bin":
+        pts = np.asarray(points, np.float32)
+        np.hstack([pts[:, :3], np.zeros((len(pts), 1), np.float32)]).tofile(p)
+    elif suffix in (".txt", ".xyz"):
+        np.savetxt(p, np.asarray(points, np.float64)[:, :3], fmt="%.7f")
+    elif suffix in (".ply", ".pcd"):
+        import open3d as o3d
+
+        pc = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(np.asarray(points, np.float64)[:, :3]))
+        o3d.io.write_point_cloud(str(p), pc)
+    else:
+        raise CloudError(f"{p}: unknown point cloud format {suffix}")
+
+
+def voxel_downsample(points: np.ndarray, voxel_size: float) -> np.ndarray:
+    """One point per occupied voxel, at the centroid of its points (Open3D's voxel grid, in C++)."""
+    import open3d as o3d
+
+    pc = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(np.asarray(points, dtype=np.float64)))
+    return np.asarray(pc.voxel_down_sample(float(voxel_size)).points, dtype=np.float32)

@@ -1,0 +1,173 @@
+"""One place for every parameter of the pipeline, with the indoor and outdoor presets.
+
+Every metric threshold is a multiple of ``voxel_size`` so that a room at 5 cm, a street at 30 cm and a
+hand-held object at 2 mm register with the same code by changing one number. An explicit override
+(``*_m`` fields) wins over the factor when it is set.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+from dataclasses import dataclass, field
+from typing import Any, Optional
+
+EVALUATORS = ("cc", "mae", "mse", "fs_tcd", "deep_pe")
+DEVICES = ("auto", "cpu", "cuda")
+PRESETS = ("indoor", "outdoor")
+
+
+class ConfigError(ValueError):
+    """A parameter value that cannot be used; the message names the parameter."""
+
+
+@dataclass
+class Config:
+    """Parameters of one registration. Field docs double as ROS parameter descriptions."""
+
+    preset: str = "indoor"
+    voxel_size: float = 0.05
+    # --- features (radii in voxels) -------------------------------------------------------------
+    normal_radius_factor: float = 2.0
+    normal_max_nn: int = 30
+    fpfh_radius_factor: float = 5.0
+    fpfh_max_nn: int = 100
+    orient_normals: bool = True
+    viewpoint: tuple = (0.0, 0.0, 0.0)
+    max_keypoints: int = 0
+    # --- matching -------------------------------------------------------------------------------
+    mutual: bool = False
+    max_correspondences: int = 2500
+    # --- SC2-PCR (thresholds in voxels) ---------------------------------------------------------
+    d_thr_factor: float = 2.0
+    nms_radius_factor: float = 2.0
+    inlier_factor: float = 2.0
+    refine_factor: float = 2.0
+    seed_ratio: float = 0.2
+    k1: int = 30
+    k2: int = 20
+    n_pow: int = 10
+    refine_iters: int = 20
+    # --- evaluation -----------------------------------------------------------------------------
+    evaluator: str = "cc"
+    delta: float = 0.4
+    lambda_: float = 0.5
+    k: int = 16
+    t_factor: float = 2.0
+    fs_tcd_shortlist: int = 50
+    fs_tcd_k_rel: int = 100
+    fs_tcd_sigma_factor: float = 1.0
+    min_inliers: int = 3
+    weights: str = ""
+    device: str = "auto"
+    seed: int = 0
+    # --- explicit metre overrides (0 = derive from voxel_size) ----------------------------------
+    d_thr_m: float = 0.0
+    inlier_threshold_m: float = 0.0
+    nms_radius_m: float = 0.0
+    refine_threshold_m: float = 0.0
+    t_m: float = 0.0
+    extra: dict = field(default_factory=dict)
+
+    # Derived thresholds -------------------------------------------------------------------------
+    def _m(self, override: float, factor: float) -> float:
+        return float(override) if override > 0 else float(factor) * self.voxel_size
+
+    @property
+    def normal_radius(self) -> float:
+        return self.normal_radius_factor * self.voxel_size
+
+    @property
+    def fpfh_radius(self) -> float:
+        return self.fpfh_radius_factor * self.voxel_size
+
+    @property
+    def d_thr(self) -> float:
+        return self._m(self.d_thr_m, self.d_thr_factor)
+
+    @property
+    def nms_radius(self) -> float:
+        return self._m(self.nms_radius_m, self.nms_radius_factor)
+
+    @property
+    def inlier_threshold(self) -> float:
+        return self._m(self.inlier_threshold_m, self.inlier_factor)
+
+    @property
+    def refine_threshold(self) -> float:
+        return self._m(self.refine_threshold_m, self.refine_factor)
+
+    @property
+    def t(self) -> float:
+        """Deep-PE neighbour distance threshold t (paper: 0.1 m at a 5 cm voxel)."""
+        return self._m(self.t_m, self.t_factor)
+
+    @property
+    def fs_tcd_sigma(self) -> float:
+        return self.fs_tcd_sigma_factor * self.voxel_size
+
+    def shortlist_size(self, num_candidates: int) -> int:
+        """⌈δ·|H|⌉ candidates survive the CC pre-selection (at least one)."""
+        if num_candidates <= 0:
+            return 0
+        return max(1, min(num_candidates, int(math.ceil(self.delta * num_candidates - 1e-9))))
+
+    def replace(self, **changes: Any) -> "Config":
+        new = dataclasses.replace(self, **changes)
+        new.validate()
+        return new
+
+    def validate(self) -> "Config":
+        """Raise ConfigError naming the first bad parameter."""
+        def need(ok: bool, name: str, why: str) -> None:
+            if not ok:
+                raise ConfigError(f"{name}: {why}")
+
+        need(self.preset in PRESETS, "config", f"must be one of {', '.join(PRESETS)}")
+        need(math.isfinite(self.voxel_size) and self.voxel_size > 0, "voxel_size", "must be > 0")
+        need(self.evaluator in EVALUATORS, "evaluator", f"must be one of {', '.join(EVALUATORS)}")
+        need(self.device in DEVICES, "device", f"must be one of {', '.join(DEVICES)}")
+        need(0.0 < self.delta <= 1.0, "delta", "must be in (0, 1]")
+        need(0.0 <= self.lambda_ <= 1.0, "lambda", "must be in [0, 1]")
+        need(1 <= self.k <= 128, "k", "must be in [1, 128]")
+        need(self.t > 0, "t", "must be > 0")
+        need(self.max_correspondences >= 3, "max_correspondences", "must be >= 3")
+        need(0.0 < self.seed_ratio <= 1.0, "seed_ratio", "must be in (0, 1]")
+        need(self.k1 >= 3 and self.k2 >= 3 and self.k2 <= self.k1, "k1/k2", "need 3 <= k2 <= k1")
+        need(self.n_pow >= 1, "n_pow", "must be >= 1")
+        need(self.max_keypoints >= 0, "max_keypoints", "must be >= 0 (0 = all)")
+        for name in ("normal_radius_factor", "fpfh_radius_factor", "d_thr_factor",
+                     "nms_radius_factor", "inlier_factor", "refine_factor", "t_factor"):
+            need(getattr(self, name) > 0, name, "must be > 0")
+        need(len(tuple(self.viewpoint)) == 3, "viewpoint", "must have three numbers")
+        return self
+
+    def to_dict(self) -> dict:
+        d = dataclasses.asdict(self)
+        d["viewpoint"] = list(self.viewpoint)
+        return d
+
+
+def preset(name: str = "indoor", **overrides: Any) -> Config:
+    """Presets: ``indoor`` (3DMatch-like RGB-D fragments, 5 cm) and ``outdoor`` (LiDAR, 30 cm)."""
+    if name == "indoor":
+        cfg = Config(preset="indoor", voxel_size=0.05)
+    elif name == "outdoor":
+        # KITTI-style: 1.2 m IRLS threshold (= 4 voxels), wider NMS, bigger consensus sets, 20 power
+        # iterations (SC2-PCR's final KITTI configuration); keypoints are capped before matching.
+        cfg = Config(preset="outdoor", voxel_size=0.30, refine_factor=4.0, nms_radius_factor=2.0,
+                     k1=40, k2=30, n_pow=20, max_keypoints=8000, d_thr_factor=2.0)
+    else:
+        raise ConfigError(f"config: unknown preset {name!r} (use indoor or outdoor)")
+    for key, value in overrides.items():
+        if value is None:
+            continue
+        key = "lambda_" if key == "lambda" else key
+        if not hasattr(cfg, key):
+            raise ConfigError(f"{key}: not a parameter")
+        setattr(cfg, key, value)
+    return cfg.validate()
+
+
+def with_voxel(cfg: Config, voxel_size: Optional[float]) -> Config:
+    return cfg if voxel_size is None else cfg.replace(voxel_size=float(voxel_size))

@@ -1,0 +1,169 @@
+"""Data-set generation: seed ranges per split, the pair files plus manifest, and the ``deep-pe data`` CLI.
+
+A split owns a disjoint block of scene seeds (train [0, 1e6), val [1e6, 2e6), test [2e6, 3e6)), so no
+room or street of a test set can ever appear in training, whatever seed offsets the user picks.
+"""
+
+from __future__ import annotations
+
+import json
+import re
+from dataclasses import replace
+from pathlib import Path
+from typing import Optional, Union
+
+import numpy as np
+from tqdm import tqdm
+
+from .pairs import BINS, VOXEL, IndoorParams, OutdoorParams, indoor_scene_pairs, outdoor_scene_pairs
+from .store import save_pair
+
+KINDS = ("indoor", "outdoor")
+SPLITS = {"train": 0, "val": 1_000_000, "test": 2_000_000}
+SPLIT_SIZE = 1_000_000
+_KIND_ID = {"indoor": 1, "outdoor": 2}
+FORMAT = "deep_pe_ros.data/1"
+OVERLAP_DEFINITION = ("fraction of source points (voxel-downsampled at `voxel`) within 1.5*voxel of a "
+                      "voxel-downsampled target point after applying T (source -> target direction)")
+
+
+def split_range(split: str) -> range:
+    """The scene seeds a split may use."""
+    if split not in SPLITS:
+        raise ValueError(f"split: unknown {split!r} (use {', '.join(SPLITS)})")
+    return range(SPLITS[split], SPLITS[split] + SPLIT_SIZE)
+
+
+def scene_seed(split: str, seed: int, index: int) -> int:
+    """Seed of scene ``index`` of a data set = split base + user seed + index, never leaving the split."""
+    r = split_range(split)
+    s = r.start + int(seed) + int(index)
+    if seed < 0 or index < 0 or s not in r:
+        raise ValueError(f"seed: {seed} + scene {index} leaves the {split} seed range "
+                         f"[{r.start}, {r.stop}) (use 0 <= seed + scenes < {SPLIT_SIZE})")
+    return s
+
+
+def scene_rng(kind: str, seed: int) -> np.random.Generator:
+    """Independent stream per (kind, scene seed): indoor and outdoor scene 7 share nothing."""
+    return np.random.default_rng(np.random.SeedSequence([int(seed), _KIND_ID[kind]]))
+
+
+def _overlap_range(bin: str, overlap_min: Optional[float], overlap_max: Optional[float]) -> tuple:
+    if bin not in BINS:
+        raise ValueError(f"bin: unknown {bin!r} (use {', '.join(BINS)})")
+    lo, hi = BINS[bin]
+    lo = lo if overlap_min is None else float(overlap_min)
+    hi = hi if overlap_max is None else float(overlap_max)
+    if not (0.0 <= lo < hi <= 1.0):
+        raise ValueError(f"overlap: need 0 <= overlap-min < overlap-max <= 1, got {lo} and {hi}")
+    return lo, hi
+
+
+def generate(kind: str, split: str, pairs: int, seed: int, out: Union[str, Path], bin: str = "any",
+             progress: bool = True, overlap_min: Optional[float] = None, overlap_max: Optional[float] = None,
+             pairs_per_scene: Optional[int] = None,
+             params: Optional[Union[IndoorParams, OutdoorParams]] = None) -> Path:
+    """Write ``out/pair_00000.npz …`` and ``out/manifest.json``; returns ``out``.
+
+    Scenes are generated one after another (scene seeds split base + seed, + 1, …) and each contributes up to
+    ``pairs_per_scene`` pairs whose overlap falls in the bin (rejection sampling), until ``pairs`` are written.
+    The same arguments always give byte-identical files.
+    """
+    if kind not in KINDS:
+        raise ValueError(f"kind: unknown {kind!r} (use {', '.join(KINDS)})")
+    split_range(split)
+    if isinstance(pairs, bool) or not isinstance(pairs, (int, np.integer)) or pairs < 1:
+        raise ValueError(f"pairs: must be a positive integer, got {pairs!r}")
+    if isinstance(seed, bool) or not isinstance(seed, (int, np.integer)) or seed < 0:
+        raise ValueError(f"seed: must be a non-negative integer, got {seed!r}")
+    scene_seed(split, seed, 0)
+    lo, hi = _overlap_range(bin, overlap_min, overlap_max)
+    if params is None:
+        params = IndoorParams() if kind == "indoor" else OutdoorParams()
+    if not isinstance(params, IndoorParams if kind == "indoor" else OutdoorParams):
+        raise ValueError(f"params: wrong parameter type {type(params).__name__} for kind {kind}")
+    if pairs_per_scene is not None:
+        if pairs_per_scene < 1:
+            raise ValueError(f"pairs-per-scene: must be >= 1, got {pairs_per_scene}")
+        params = replace(params, pairs_per_scene=int(pairs_per_scene))
+    scene_seed(split, seed, -(-pairs // params.pairs_per_scene) - 1)  # the fewest scenes it can take
+    out = Path(out)
+    if out.exists() and not out.is_dir():
+        raise ValueError(f"out: {out} exists and is not a directory")
+    out.mkdir(parents=True, exist_ok=True)
+    for stale in out.iterdir():  # a re-run must not leave pairs of an earlier, larger run behind
+        if re.fullmatch(r"pair_\d{5,}\.npz", stale.name) or stale.name == "manifest.json":
+            stale.unlink()
+
+    entries: list = []
+    seeds_used: list = []
+    max_scenes = max(40, 25 * pairs)
+    bar = tqdm(total=pairs, disable=not progress, desc=f"{kind} {split} {bin}", unit="pair")
+    index = 0
+    try:
+        while len(entries) < pairs:
+            if index >= max_scenes:
+                raise ValueError(f"overlap: only {len(entries)} of {pairs} pairs in [{lo}, {hi}] "
+                                 f"after {index} scenes; widen the overlap range")
+            s = scene_seed(split, seed, index)
+            rng = scene_rng(kind, s)
+            n_max = min(params.pairs_per_scene, pairs - len(entries))
+            if kind == "indoor":
+                got = indoor_scene_pairs(s, rng, lo, hi, params, n_max)
+            else:
+                got = outdoor_scene_pairs(s, rng, lo, hi, bin, params, n_max)
+            seeds_used.append(s)
+            for p in got:
+                name = f"pair_{len(entries):05d}.npz"
+                save_pair(out / name, p)
+                entries.append({"file": name, "overlap": round(float(p["overlap"]), 6),
+                                "src_points": int(len(p["src"])), "tgt_points": int(len(p["tgt"])),
+                                **p["meta"]})
+                bar.update(1)
+            index += 1
+    finally:
+        bar.close()
+    manifest = {
+        "format": FORMAT, "kind": kind, "split": split, "seed": int(seed), "bin": bin,
+        "overlap_range": [lo, hi], "overlap_definition": OVERLAP_DEFINITION, "voxel": VOXEL[kind],
+        "seed_range": [split_range(split).start, split_range(split).stop], "scene_seeds": seeds_used,
+        "params": params.to_dict(), "num_pairs": len(entries), "pairs": entries,
+    }
+    (out / "manifest.json").write_text(json.dumps(manifest, indent=1, sort_keys=True) + "\n")
+    return out
+
+
+# --- CLI ------------------------------------------------------------------------------------------
+def add_cli(subparsers) -> None:
+    """Mount ``data generate`` on a ``deep-pe`` argparse sub-parser collection."""
+    p = subparsers.add_parser("data", help="synthetic indoor / outdoor registration data sets")
+    sub = p.add_subparsers(dest="data_command", metavar="{generate}")
+    sub.required = True
+    g = sub.add_parser("generate", help="write pair_*.npz + manifest.json for one split and overlap bin")
+    g.add_argument("--kind", required=True, choices=KINDS, help="indoor (3DMatch-like) or outdoor (KITTI-like)")
+    g.add_argument("--split", required=True, choices=tuple(SPLITS), help="train, val or test (disjoint seeds)")
+    g.add_argument("--pairs", required=True, type=int, help="number of pairs to write")
+    g.add_argument("--seed", type=int, default=0, help="offset into the split's seed range (default 0)")
+    g.add_argument("--out", required=True, help="output directory")
+    g.add_argument("--bin", default="any", choices=tuple(BINS),
+                   help="overlap bin: hi (>30%%, 3DMatch), lo (10-30%%, 3DLoMatch), any (>=10%%)")
+    g.add_argument("--overlap-min", type=float, default=None, help="override the bin's lower overlap bound")
+    g.add_argument("--overlap-max", type=float, default=None, help="override the bin's upper overlap bound")
+    g.add_argument("--pairs-per-scene", type=int, default=None, help="pairs drawn from one room / drive (6)")
+    g.add_argument("--quiet", action="store_true", help="no progress bar")
+    p.set_defaults(func=run_cli)
+
+
+def run_cli(args) -> int:
+    """Run a parsed ``data`` command; raises ValueError (one line) on bad arguments."""
+    if getattr(args, "data_command", None) != "generate":
+        raise ValueError("data: use `deep-pe data generate ...`")
+    out = generate(args.kind, args.split, args.pairs, args.seed, args.out, bin=args.bin,
+                   progress=not args.quiet, overlap_min=args.overlap_min, overlap_max=args.overlap_max,
+                   pairs_per_scene=args.pairs_per_scene)
+    man = json.loads((out / "manifest.json").read_text())
+    ov = [p["overlap"] for p in man["pairs"]]
+    print(f"wrote {man['num_pairs']} {args.kind} pairs to {out} (overlap {min(ov):.2f}-{max(ov):.2f}, "
+          f"{len(man['scene_seeds'])} scenes)")
+    return 0

@@ -1,0 +1,237 @@
+"""Fragments, scans and pairs: what the sensors see, how much two views share, which pairs to keep.
+
+Overlap convention (documented in docs/data.md): both clouds are voxel-downsampled at the registration
+voxel; overlap = fraction of *source* voxels whose centre lies within 1.5 voxel of a target voxel centre
+after mapping the source by the ground-truth T (source → target, as in Predator's 3DLoMatch script).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from typing import Optional
+
+import numpy as np
+from scipy.spatial import cKDTree
+
+from ..geometry import rotation_about
+from .scenes import make_room, make_street
+from .sensors import PinholeCamera, SpinningLidar, raycasting_scene
+from .trajectory import RoomTrajectory, drive_poses
+
+BINS = {"hi": (0.30, 1.0), "lo": (0.10, 0.30), "any": (0.10, 1.0)}
+VOXEL = {"indoor": 0.05, "outdoor": 0.30}
+
+
+def voxel_down(points: np.ndarray, voxel: float) -> np.ndarray:
+    """Centroid per occupied voxel, ordered by voxel key: deterministic, unlike hash-map order."""
+    if len(points) == 0:
+        return np.zeros((0, 3), dtype=points.dtype)
+    key = np.floor(points / voxel).astype(np.int64)
+    key -= key.min(0)
+    span = key.max(0) + 1
+    flat = (key[:, 0] * span[1] + key[:, 1]) * span[2] + key[:, 2]
+    _, inv, cnt = np.unique(flat, return_inverse=True, return_counts=True)
+    out = np.zeros((len(cnt), 3), dtype=np.float64)
+    for k in range(3):
+        out[:, k] = np.bincount(inv, weights=points[:, k], minlength=len(cnt))
+    return (out / cnt[:, None]).astype(points.dtype)
+
+
+def transform(T: np.ndarray, pts: np.ndarray) -> np.ndarray:
+    return pts @ T[:3, :3].T + T[:3, 3]
+
+
+def overlap_ratio(src: np.ndarray, tgt: np.ndarray, T: np.ndarray, voxel: float,
+                  tgt_tree: Optional[cKDTree] = None) -> float:
+    """Fraction of voxelised source points within 1.5 voxel of the voxelised target under T."""
+    s = voxel_down(np.asarray(src, np.float64), voxel)
+    if len(s) == 0:
+        return 0.0
+    if tgt_tree is None:
+        tgt_tree = cKDTree(voxel_down(np.asarray(tgt, np.float64), voxel))
+    d, _ = tgt_tree.query(transform(np.asarray(T, np.float64), s), k=1, distance_upper_bound=1.5 * voxel)
+    return float(np.isfinite(d).mean())
+
+
+def _overlap_world(a_world: np.ndarray, tree_b: cKDTree, voxel: float) -> float:
+    d, _ = tree_b.query(a_world, k=1, distance_upper_bound=1.5 * voxel)
+    return float(np.isfinite(d).mean()) if len(a_world) else 0.0
+
+
+def _cap(points: np.ndarray, n_max: int, rng: np.random.Generator) -> np.ndarray:
+    if len(points) <= n_max:
+        return points
+    idx = np.sort(rng.choice(len(points), size=n_max, replace=False))
+    return points[idx]
+
+
+def relative(T_a_world: np.ndarray, T_b_world: np.ndarray) -> np.ndarray:
+    """T mapping points of frame a into frame b, given both sensor-to-world poses."""
+    Tb_inv = np.eye(4)
+    Tb_inv[:3, :3] = T_b_world[:3, :3].T
+    Tb_inv[:3, 3] = -T_b_world[:3, :3].T @ T_b_world[:3, 3]
+    return Tb_inv @ T_a_world
+
+
+@dataclass
+class IndoorParams:
+    """Knobs of the indoor generator (recorded in the manifest)."""
+
+    camera: PinholeCamera = field(default_factory=PinholeCamera)
+    fragments: int = 12              # fragments rendered per room, spread over the trajectory
+    views: tuple = (5, 10)           # views fused per fragment (inclusive range, drawn per room)
+    view_step: float = 0.012         # trajectory parameter between fused views (fraction of a loop)
+    turns: float = 1.5               # loops walked per room
+    fragment_voxel: float = 0.02     # pre-downsampling of the fused fragment
+    max_points: int = 40000
+    pose_jitter_deg: float = 0.15    # per-view pose error of the fusion (rotation, deg)
+    pose_jitter_m: float = 0.004     # ... (translation, m)
+    clutter: float = 1.0
+    pairs_per_scene: int = 6
+
+    def to_dict(self) -> dict:
+        d = {k: getattr(self, k) for k in self.__dataclass_fields__ if k != "camera"}
+        d["views"] = list(self.views)
+        d["camera"] = self.camera.params()
+        return d
+
+
+@dataclass
+class OutdoorParams:
+    """Knobs of the outdoor generator (recorded in the manifest)."""
+
+    lidar: SpinningLidar = field(default_factory=SpinningLidar)
+    street_length: float = 160.0
+    min_distance: float = 10.0        # KITTI protocol: pairs at least 10 m apart
+    distance: dict = field(default_factory=lambda: {"hi": (10.0, 20.0), "lo": (25.0, 60.0), "any": (10.0, 20.0)})
+    station_step: float = 0.5         # scans are taken on a 0.5 m grid of stations
+    max_points: int = 120000
+    big_voxel: float = 0.10           # pre-downsampling when a scan has more than max_points
+    clutter: float = 1.0
+    pairs_per_scene: int = 6
+    tries_per_pair: int = 6
+
+    def to_dict(self) -> dict:
+        d = {k: getattr(self, k) for k in self.__dataclass_fields__ if k != "lidar"}
+        d["distance"] = {k: list(v) for k, v in self.distance.items()}
+        d["lidar"] = self.lidar.params()
+        return d
+
+
+def _jitter(rng: np.random.Generator, deg: float, m: float) -> np.ndarray:
+    T = np.eye(4)
+    T[:3, :3] = rotation_about(rng.normal(size=3), np.deg2rad(deg) * rng.normal())
+    T[:3, 3] = rng.normal(0.0, m, 3)
+    return T
+
+
+def indoor_scene_pairs(scene_seed: int, rng: np.random.Generator, lo: float, hi: float,
+                       params: IndoorParams, n_max: int) -> list:
+    """Up to ``n_max`` fragment pairs of one room with overlap in [lo, hi] (src → tgt)."""
+    room = make_room(rng, params.clutter)
+    scene = raycasting_scene(room.vertices, room.triangles)
+    traj = RoomTrajectory(room, rng, turns=params.turns)
+    n_views = int(rng.integers(params.views[0], params.views[1] + 1))
+    cam = params.camera
+    K = params.fragments
+    span = params.view_step * (n_views - 1)
+    starts = (np.arange(K) + rng.uniform(0.0, 0.6, K)) * (params.turns - span) / K
+    frags, worlds, trees = [], [], []
+    voxel = VOXEL["indoor"]
+    for s in starts:
+        ts = s + params.view_step * np.arange(n_views)
+        poses = traj.poses(ts)
+        first = poses[0]
+        pts = []
+        for i, P in enumerate(poses):
+            cloud = cam.render(scene, P, rng)
+            T_view = relative(P, first)  # view i → first camera
+            if i > 0 and params.pose_jitter_deg > 0:
+                T_view = _jitter(rng, params.pose_jitter_deg, params.pose_jitter_m) @ T_view
+            pts.append(transform(T_view, cloud))
+        pts = voxel_down(np.concatenate(pts), params.fragment_voxel)
+        pts = _cap(pts, params.max_points, rng).astype(np.float32)
+        frags.append((pts, first))
+        w = transform(first, voxel_down(pts.astype(np.float64), voxel))  # voxelised in its own frame
+        worlds.append(w)
+        trees.append(cKDTree(w))
+    ov = np.zeros((K, K))
+    for i in range(K):
+        for j in range(K):
+            if i != j:
+                ov[i, j] = _overlap_world(worlds[i], trees[j], voxel)
+    cand = [(i, j) for i in range(K) for j in range(K) if i != j and lo <= ov[i, j] <= hi
+            and len(frags[i][0]) >= 500 and len(frags[j][0]) >= 500]
+    order = rng.permutation(len(cand))
+    chosen, used = [], {}
+    for k in order:  # spread pairs over fragments: each fragment in at most two chosen pairs
+        i, j = cand[k]
+        if used.get(i, 0) >= 2 or used.get(j, 0) >= 2 or (j, i) in chosen:
+            continue
+        chosen.append((i, j))
+        used[i] = used.get(i, 0) + 1
+        used[j] = used.get(j, 0) + 1
+        if len(chosen) >= n_max:
+            break
+    sensor = cam.sensor_dict(n_views)
+    out = []
+    for i, j in chosen:
+        out.append({"src": frags[i][0], "tgt": frags[j][0], "T": relative(frags[i][1], frags[j][1]),
+                    "overlap": float(ov[i, j]), "kind": "indoor", "voxel": voxel, "sensor": sensor,
+                    "meta": {"scene_seed": int(scene_seed), "room_shape": room.shape, "src_fragment": int(i),
+                             "tgt_fragment": int(j), "fused_views": n_views}})
+    return out
+
+
+def outdoor_scene_pairs(scene_seed: int, rng: np.random.Generator, lo: float, hi: float, bin_name: str,
+                        params: OutdoorParams, n_max: int) -> list:
+    """Up to ``n_max`` scan pairs of one drive, ≥ min_distance apart, overlap in [lo, hi]."""
+    street = make_street(rng, params.street_length, params.clutter)
+    scene = raycasting_scene(street.vertices, street.triangles)
+    stations = np.arange(0.0, params.street_length + 1e-9, params.station_step)
+    poses = drive_poses(street, stations, rng)
+    lidar = params.lidar
+    voxel = VOXEL["outdoor"]
+    dmin, dmax = params.distance.get(bin_name, params.distance["any"])
+    dmin = max(dmin, params.min_distance)
+    cache: dict = {}
+
+    def scan(k: int):
+        if k not in cache:
+            srng = np.random.default_rng([scene_seed, 7, k])  # per-station stream: order-independent
+            pts = lidar.render(scene, poses[k], srng)
+            if len(pts) > params.max_points:
+                pts = voxel_down(pts, params.big_voxel)
+                pts = _cap(pts, params.max_points, srng)
+            pts = pts.astype(np.float32)
+            w = transform(poses[k], voxel_down(pts.astype(np.float64), voxel))  # voxelised in its own frame
+            cache[k] = (pts, w, cKDTree(w))
+        return cache[k]
+
+    out, used = [], set()
+    for _ in range(n_max * params.tries_per_pair):
+        if len(out) >= n_max:
+            break
+        dist = rng.uniform(dmin, dmax)
+        steps = int(round(dist / params.station_step))
+        if steps >= len(stations):
+            continue
+        a = int(rng.integers(0, len(stations) - steps))
+        b = a + steps
+        if rng.random() < 0.5:
+            a, b = b, a
+        if (a, b) in used:
+            continue
+        T = relative(poses[a], poses[b])
+        if np.linalg.norm(T[:3, 3]) < params.min_distance:
+            continue
+        sa, sb = scan(a), scan(b)
+        ov = _overlap_world(sa[1], sb[2], voxel)
+        if not (lo <= ov <= hi):
+            continue
+        used.add((a, b))
+        out.append({"src": sa[0], "tgt": sb[0], "T": T, "overlap": ov, "kind": "outdoor", "voxel": voxel,
+                    "sensor": lidar.sensor_dict(),
+                    "meta": {"scene_seed": int(scene_seed), "src_station": float(stations[a]),
+                             "tgt_station": float(stations[b]), "distance": float(np.linalg.norm(T[:3, 3]))}})
+    return out

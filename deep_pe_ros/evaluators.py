@@ -1,0 +1,162 @@
+"""Pose evaluators behind one interface: candidates + per-pair context → a score per candidate.
+
+CC, MAE and MSE come from one S×N residual matrix (design note §6.1–6.3); FS-TCD follows SC2-PCR++'s
+``select_best_trans`` (§6.4). Deep-PE registers itself here lazily so importing this module never needs
+the network.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from typing import Callable, Dict, Optional
+
+import numpy as np
+
+from .config import Config
+from .sc2pcr import refine, residuals_sq
+from .structures import Candidates, Cloud, Correspondences, Features, Scores
+
+
+@dataclass
+class PairContext:
+    """Everything about one pair that does not depend on the candidate pose, computed once."""
+
+    source: Features
+    target: Features
+    corr: Correspondences
+    config: Config
+    source_cloud: Optional[Cloud] = None
+    target_cloud: Optional[Cloud] = None
+    cache: dict = field(default_factory=dict)
+
+    def residuals(self, candidates: Candidates) -> np.ndarray:
+        """S×N residual norms of the correspondences under each candidate."""
+        return np.sqrt(residuals_sq(candidates.R, candidates.t, self.corr.P, self.corr.Q))
+
+
+class Evaluator:
+    """Scores candidates; higher is better. ``has_confidence``: the score is a probability in [0, 1]."""
+
+    name = "base"
+    has_confidence = False
+
+    def __init__(self, config: Config):
+        self.config = config
+
+    def score(self, candidates: Candidates, ctx: PairContext) -> Scores:  # pragma: no cover - interface
+        raise NotImplementedError
+
+
+def correspondence_count(res: np.ndarray, tau: float) -> np.ndarray:
+    return (res < tau).sum(axis=1).astype(np.float64)
+
+
+class CC(Evaluator):
+    """Inlier count (RANSAC's and SC2-PCR's criterion)."""
+
+    name = "cc"
+
+    def score(self, candidates, ctx):
+        return Scores(correspondence_count(ctx.residuals(candidates), ctx.config.inlier_threshold))
+
+
+class MAE(Evaluator):
+    """Σ over inliers of the margin 1 − r/τ (Yang et al.): good fits count more, outliers all zero."""
+
+    name = "mae"
+
+    def score(self, candidates, ctx):
+        tau = ctx.config.inlier_threshold
+        margin = np.clip(1.0 - ctx.residuals(candidates) / tau, 0.0, None)
+        return Scores(margin.sum(axis=1).astype(np.float64))
+
+
+class MSE(Evaluator):
+    """Σ over inliers of the squared margin ((τ − r)/τ)²: rewards very small residuals more than MAE."""
+
+    name = "mse"
+
+    def score(self, candidates, ctx):
+        tau = ctx.config.inlier_threshold
+        margin = np.clip(1.0 - ctx.residuals(candidates) / tau, 0.0, None)
+        return Scores((margin * margin).sum(axis=1).astype(np.float64))
+
+
+def _largest_star(X: np.ndarray, Y: np.ndarray, sigma: float, chunk: int = 4096) -> int:
+    """max_a Σ_b 1[| ‖x_a − x_b‖ − ‖y_a − y_b‖ | < σ]: the largest length-consistent star."""
+    import torch
+
+    n = len(X)
+    if n == 0:
+        return 0
+    Xt = torch.as_tensor(X - X.mean(0), dtype=torch.float32)
+    Yt = torch.as_tensor(Y - Y.mean(0), dtype=torch.float32)
+    best = 0
+    for s in range(0, n, chunk):
+        d = (torch.cdist(Xt[s:s + chunk], Xt) - torch.cdist(Yt[s:s + chunk], Yt)).abs_()
+        best = max(best, int((d < sigma).sum(dim=1).max()))
+    return best
+
+
+class FSTCD(Evaluator):
+    """SC2-PCR++'s feature- and spatial-consistency constrained truncated distance.
+
+    As in the reference, only the top ``fs_tcd_shortlist`` candidates by CC are scored, each after one
+    IRLS step; the rest score −1 so the interface still returns one value per candidate. The refined
+    poses are exposed in ``refined`` so the pipeline can start the final refinement from them.
+    """
+
+    name = "fs_tcd"
+
+    def score(self, candidates, ctx):
+        cfg = ctx.config
+        tau = cfg.inlier_threshold
+        corr = ctx.corr
+        if corr.knn_idx is None:
+            raise RuntimeError("fs_tcd needs the feature-neighbour table (match with k_rel > 0)")
+        res = ctx.residuals(candidates)
+        cc = correspondence_count(res, tau)
+        order = np.argsort(-cc, kind="stable")[:cfg.fs_tcd_shortlist]
+        X = ctx.source.xyz.astype(np.float64)
+        Yk = ctx.target.xyz[corr.knn_idx].astype(np.float64)            # M×K×3
+        out = np.full(len(candidates), -1.0)
+        self.refined = candidates.T.copy()
+        for i in order:
+            T = refine(self.refined[i], corr.P, corr.Q, cfg.refine_threshold, iters=1)
+            self.refined[i] = T
+            Xw = X @ T[:3, :3].T + T[:3, 3]
+            e = np.linalg.norm(Xw[:, None, :] - Yk, axis=2)                # M×K
+            verified = e.min(axis=1) <= tau
+            pick = np.argmin(corr.knn_dist + 2.0 * (e > 1.5 * tau), axis=1)
+            V = np.nonzero(verified)[0]
+            Y = Yk[V, pick[V]]
+            out[i] = _largest_star(X[V], Y, cfg.fs_tcd_sigma)
+        return Scores(out)
+
+
+_REGISTRY: Dict[str, Callable[[Config], Evaluator]] = {
+    "cc": CC, "mae": MAE, "mse": MSE, "fs_tcd": FSTCD,
+}
+
+
+def _deep_pe(config: Config) -> Evaluator:
+    from .model.evaluator import DeepPEEvaluator
+
+    return DeepPEEvaluator(config)
+
+
+_REGISTRY["deep_pe"] = _deep_pe
+
+
+def register_evaluator(name: str, factory: Callable[[Config], Evaluator]) -> None:
+    _REGISTRY[name] = factory
+
+
+def available() -> list:
+    return sorted(_REGISTRY)
+
+
+def get_evaluator(name: str, config: Config) -> Evaluator:
+    if name not in _REGISTRY:
+        raise ValueError(f"evaluator: unknown {name!r} (use {', '.join(available())})")
+    return _REGISTRY[name](config)

@@ -1,0 +1,51 @@
+"""FPFH descriptors (Open3D) on voxel-downsampled keypoints, with normals oriented to the sensor."""
+
+from __future__ import annotations
+
+from typing import Optional, Sequence
+
+import numpy as np
+
+from .clouds import CloudError, check_extent, voxel_downsample
+from .structures import Features
+
+
+def _o3d():
+    import open3d as o3d
+
+    return o3d
+
+
+def compute(points: np.ndarray, voxel_size: float, normal_radius: float, fpfh_radius: float,
+            normal_max_nn: int = 30, fpfh_max_nn: int = 100, viewpoint: Optional[Sequence[float]] = (0, 0, 0),
+            max_keypoints: int = 0, rng_seed: int = 0, what: str = "cloud") -> Features:
+    """Down-sample at ``voxel_size`` and describe each keypoint with a unit-norm 33-D FPFH.
+
+    Normals are oriented toward ``viewpoint`` (the sensor origin): Open3D leaves their sign arbitrary,
+    and consistent signs roughly triple the inlier ratio of FPFH matches on real scans.
+    """
+    o3d = _o3d()
+    xyz = voxel_downsample(points, voxel_size)
+    check_extent(xyz, voxel_size, what)
+    if max_keypoints and len(xyz) > max_keypoints:
+        # Without replacement (the SC2-PCR reference samples with replacement and duplicates points).
+        keep = np.sort(np.random.default_rng(rng_seed).choice(len(xyz), max_keypoints, replace=False))
+        xyz = xyz[keep]
+    pc = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(xyz.astype(np.float64)))
+    pc.estimate_normals(o3d.geometry.KDTreeSearchParamHybrid(radius=normal_radius, max_nn=normal_max_nn))
+    if viewpoint is not None:
+        pc.orient_normals_towards_camera_location(np.asarray(viewpoint, dtype=np.float64))
+    fpfh = o3d.pipelines.registration.compute_fpfh_feature(
+        pc, o3d.geometry.KDTreeSearchParamHybrid(radius=fpfh_radius, max_nn=fpfh_max_nn))
+    desc = np.asarray(fpfh.data, dtype=np.float32).T.copy()
+    desc /= np.linalg.norm(desc, axis=1, keepdims=True) + 1e-6
+    if not np.isfinite(desc).all():
+        raise CloudError(f"{what}: FPFH produced non-finite values")
+    normals = np.asarray(pc.normals, dtype=np.float32)
+    return Features(xyz=xyz, normals=normals, fpfh=desc, voxel_size=float(voxel_size))
+
+
+def from_config(points: np.ndarray, config, viewpoint=None, what: str = "cloud") -> Features:
+    vp = None if not config.orient_normals else (config.viewpoint if viewpoint is None else viewpoint)
+    return compute(points, config.voxel_size, config.normal_radius, config.fpfh_radius,
+                   config.normal_max_nn, config.fpfh_max_nn, vp, config.max_keypoints, config.seed, what)

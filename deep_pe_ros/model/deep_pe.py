@@ -1,0 +1,426 @@
+"""The Deep-PE network: pose-aware attention (PAA) + pose confidence prediction (PCP).
+
+For a candidate pose H (source → target), every coarse source point is moved by H and looks at its k
+nearest *fine* target points; neighbours farther than t have their features zeroed, so they still take a
+share of the softmax (logit 0) but add nothing (value 0). The same is done for the coarse target points
+against the fine source points under H⁻¹. The residual "attended − own" feature of all 2·Nc coarse points
+is max-pooled to one vector G and an MLP turns it into a confidence.
+
+Speed comes from what does not depend on the pose, computed once per pair and reused for every candidate
+(:meth:`DeepPENet.geometry` and :meth:`DeepPENet.encode`): the embedded features, the fine-level neighbour
+grids, the K/V projections and — at inference — the whole table of query·key logits, so a pose costs one
+radius-limited kNN, a gather of logits and a weighted sum of values (``embedding_bag``) over the
+neighbours that are within t only. Work is done in chunks of poses so memory stays bounded, and every
+pose is scored independently of the others in the chunk (eval mode), so batched = one by one.
+
+Additions to the paper-faithful minimum, both switchable (``Arch.geo``, stored in the weights file):
+* a per-head logit bias from two pose-dependent, frame-invariant numbers per neighbour — its distance
+  after the pose (in units of t) and the cosine between the moved query normal and the neighbour normal;
+* a per-point term added to the residual, linear in [share of the k neighbours within t, their mean
+  distance/t, their mean normal cosine]; it is zero for points with no neighbour within t.
+"""
+
+from __future__ import annotations
+
+import math
+import warnings
+from dataclasses import asdict, dataclass, fields
+from typing import Optional
+
+import numpy as np
+import torch
+import torch.nn.functional as F
+from torch import Tensor, nn
+
+from .extractor import KINDS, FPFHExtractor, TwoLevel
+
+MIXERS = ("paa", "nn_residual")
+LOGIT_CLAMP = 30.0
+warnings.filterwarnings("ignore", message="index_reduce\\(\\) is in beta")
+
+
+@dataclass
+class Arch:
+    """Architecture hyper-parameters; stored in (and restored from) the weights file."""
+
+    d: int = 256
+    heads: int = 4
+    k: int = 16
+    coarse_points: int = 256
+    fine_points: int = 2048
+    feature_kind: str = "fpfh_ms"
+    coarse_voxel_factor: float = 2.0
+    coarse_fpfh_factor: float = 10.0
+    mixer: str = "paa"          # "paa" or "nn_residual" (ablation: nearest neighbour's feature − own)
+    geo: bool = True            # distance / normal terms (module docstring)
+    hidden: tuple = (64, 16)    # PCP MLP widths after d
+    dropout: float = 0.5
+
+    def __post_init__(self):
+        self.hidden = tuple(int(h) for h in self.hidden)
+        if self.d % self.heads:
+            raise ValueError(f"d={self.d} is not divisible by heads={self.heads}")
+        if self.mixer not in MIXERS:
+            raise ValueError(f"mixer must be one of {', '.join(MIXERS)}, not {self.mixer!r}")
+        if self.feature_kind not in KINDS:
+            raise ValueError(f"feature_kind must be one of {', '.join(KINDS)}, not {self.feature_kind!r}")
+        if self.k < 1:
+            raise ValueError("k must be >= 1")
+
+    def to_dict(self) -> dict:
+        out = asdict(self)
+        out["hidden"] = list(self.hidden)
+        return out
+
+    @classmethod
+    def from_dict(cls, d: dict) -> "Arch":
+        names = {f.name for f in fields(cls)}
+        unknown = set(d) - names
+        if unknown:
+            raise ValueError(f"unknown architecture fields {sorted(unknown)}")
+        return cls(**d)
+
+    def extractor(self) -> FPFHExtractor:
+        return FPFHExtractor(self.coarse_points, self.fine_points, self.feature_kind,
+                             self.coarse_voxel_factor, self.coarse_fpfh_factor)
+
+
+class RadiusKNN:
+    """The ≤ k nearest of a fixed point set within radius r of each query, on a hashed grid.
+
+    Built once per pair: cells of side r/2; each cell keeps the list of points that can lie within r of
+    a query inside it (CSR layout, no padding). A query costs one ``searchsorted`` plus a few dozen
+    distances, runs on any torch device, and costs almost nothing where no point is within r (most
+    queries of a wrong pose). Measured 2–3× faster than a scipy KD-tree (with distance bound) here.
+    """
+
+    SUB = 2                 # cells per radius
+    DENSE_MAX = 1 << 23     # largest grid (cells) that gets a dense lookup table (64 MB of int64)
+
+    def __init__(self, points: Tensor, radius: float, k: int):
+        self.r = float(radius)
+        self.k = int(k)
+        dev = points.device
+        pts = points.float()
+        self.m = len(pts)
+        g = self.g = self.r / self.SUB
+        if self.m == 0:
+            self.keys = torch.zeros(0, dtype=torch.long, device=dev)
+            return
+        self.origin = pts.min(0).values - self.r - g
+        cell = torch.floor((pts - self.origin) / g).long()              # ≥ SUB + 1 on every axis
+        self.dims = cell.max(0).values + self.SUB + 2
+        if float(self.dims.double().prod()) > 2.0 ** 62:
+            raise ValueError("point extent too large for the neighbour grid at this radius")
+        span = torch.arange(-self.SUB, self.SUB + 1, device=dev)
+        off = torch.stack(torch.meshgrid(span, span, span, indexing="ij"), -1).reshape(1, -1, 3)
+        cand = cell[:, None, :] + off                                    # cells that may hold a query
+        lo = self.origin + cand.float() * g
+        gap = (lo - pts[:, None]).clamp(min=0) + (pts[:, None] - lo - g).clamp(min=0)
+        keep = (gap * gap).sum(-1) <= self.r * self.r                    # cell box within r of the point
+        pid = torch.arange(self.m, device=dev)[:, None].expand(-1, off.shape[1])[keep]
+        key = self._key(cand[keep])
+        order = torch.argsort(key * (self.m + 1) + pid)
+        key, self.pid = key[order], pid[order]
+        self.keys, self.counts = torch.unique_consecutive(key, return_counts=True)
+        self.start = torch.cumsum(self.counts, 0) - self.counts
+        self.xyz = pts[self.pid].contiguous()
+        # A dense cell → list table when the grid is small (indoor: ~10⁶ cells); else binary search.
+        self.lut = None
+        ncell = int(self.dims.prod())
+        if ncell <= self.DENSE_MAX:
+            self.lut = torch.full((ncell,), -1, dtype=torch.long, device=dev)
+            self.lut[self.keys] = torch.arange(len(self.keys), device=dev)
+
+    def _key(self, c: Tensor) -> Tensor:
+        return (c[..., 0] * self.dims[1] + c[..., 1]) * self.dims[2] + c[..., 2]
+
+    def query(self, x: Tensor):
+        """Neighbour pairs (query row, point index, squared distance), grouped by ascending row.
+
+        Only pairs within r are returned, at most k per row (the k nearest); order inside a row is
+        unspecified.
+        """
+        dev = x.device
+        empty = (torch.zeros(0, dtype=torch.long, device=dev),) * 2 + (torch.zeros(0, device=dev),)
+        if self.m == 0 or len(x) == 0:
+            return empty
+        c = torch.floor((x - self.origin) / self.g).long()
+        inside = ((c >= 0) & (c < self.dims)).all(-1)
+        if self.lut is not None:
+            slot = _take(self.lut, torch.where(inside, self._key(c), torch.zeros_like(c[:, 0])))
+            hq = torch.nonzero(inside & (slot >= 0)).squeeze(1)
+            ph = _take(slot, hq)
+        else:
+            key = torch.where(inside, self._key(c), torch.full_like(c[:, 0], -1))
+            pos = torch.searchsorted(self.keys, key).clamp(max=len(self.keys) - 1)
+            hq = torch.nonzero(inside & (_take(self.keys, pos) == key)).squeeze(1)
+            ph = _take(pos, hq)
+        if len(hq) == 0:
+            return empty
+        cnt = _take(self.counts, ph)
+        qid = torch.repeat_interleave(hq, cnt)
+        ent = torch.repeat_interleave(_take(self.start, ph) - (torch.cumsum(cnt, 0) - cnt), cnt)
+        ent = ent + torch.arange(len(ent), device=dev)
+        diff = _take(x, qid) - _take(self.xyz, ent)
+        d2 = (diff * diff).sum(-1)
+        v = torch.nonzero(d2 <= self.r * self.r).squeeze(1)
+        rows, cols, d2 = _take(qid, v), _take(self.pid, _take(ent, v)), _take(d2, v)
+        n = torch.bincount(rows, minlength=len(x))
+        if bool((n > self.k).any()):       # rare: keep the k nearest of crowded rows
+            crowd = torch.nonzero(_take(n > self.k, rows)).squeeze(1)
+            rc = _take(rows, crowd)
+            order = torch.argsort(rc.double() * 4.0 + _take(d2, crowd).double() / (self.r * self.r))
+            per = torch.bincount(rc, minlength=len(x))
+            rowpos = torch.cumsum(per, 0) - per                          # first slot of each row
+            rank = torch.arange(len(crowd), device=dev) - _take(rowpos, _take(rc, order))
+            keepm = torch.ones(len(rows), dtype=torch.bool, device=dev)
+            keepm[crowd] = False
+            keepm[_take(crowd, _take(order, torch.nonzero(rank < self.k).squeeze(1)))] = True
+            keep = torch.nonzero(keepm).squeeze(1)
+            rows, cols, d2 = _take(rows, keep), _take(cols, keep), _take(d2, keep)
+        return rows, cols, d2
+
+
+@dataclass
+class Side:
+    """One direction of the pair: coarse points of cloud A querying fine points of cloud B."""
+
+    cxyz: Tensor          # (Nc, 3) coarse points of A
+    cnorm: Tensor         # (Nc, 3)
+    cdesc: Tensor         # (Nc, Dc)
+    fnorm: Tensor         # (Mf, 3) fine normals of B
+    fdesc: Tensor         # (Mf, Df)
+    knn: RadiusKNN        # over B's fine points
+
+
+@dataclass
+class PairGeometry:
+    """Pose- and parameter-independent tensors of one pair (cache it; see DeepPENet.geometry)."""
+
+    s2t: Side
+    t2s: Side
+    t: float
+
+
+@dataclass
+class SideCode:
+    """Parameter-dependent, pose-independent encodings of one side (DeepPENet.encode)."""
+
+    Q: Tensor                   # (Nc, H, dh) queries of A's coarse points
+    K: Tensor                   # (Mf, H, dh) keys of B's fine points
+    values: Tensor              # (H, Mf + Nc + 3, dh): B's values, then A's own features, then geo rows
+    neg_sorted: Tensor          # (Nc, d) −F sorted descending per channel (max over isolated points)
+    neg_order: Tensor           # (Nc, d) the point of each sorted entry
+    neg: Tensor                 # (Nc, d) −F
+    table: Optional[Tensor]     # (Nc·Mf, H) precomputed logits (inference only)
+
+
+def _take(a: Tensor, idx: Tensor) -> Tensor:
+    """``a[idx]`` along dim 0; index_select is several times faster than advanced indexing on CPU."""
+    return a.index_select(0, idx)
+
+
+def _segment_sum(values: Tensor, rows: Tensor, n: int) -> Tensor:
+    out = values.new_zeros((n,) + values.shape[1:])
+    return out.index_add(0, rows, values)
+
+
+class DeepPENet(nn.Module):
+    """PAA + PCP over two-level features (see the module docstring)."""
+
+    def __init__(self, arch: Arch):
+        super().__init__()
+        self.arch = arch
+        d, h = arch.d, arch.heads
+        ext = arch.extractor()
+        self.embed_coarse = nn.Linear(ext.coarse_dim, d)
+        self.embed_fine = nn.Linear(ext.fine_dim, d)
+        self.wq = nn.Linear(d, d, bias=False)
+        self.wk = nn.Linear(d, d, bias=False)
+        self.wv = nn.Linear(d, d, bias=False)
+        if arch.geo:
+            self.geo_logit = nn.Linear(2, h)
+            self.geo_point = nn.Linear(3, d, bias=False)
+        layers = []
+        width = d
+        for hid in arch.hidden:
+            layers += [nn.Linear(width, hid), nn.BatchNorm1d(hid), nn.LeakyReLU(0.1), nn.Dropout(arch.dropout)]
+            width = hid
+        layers.append(nn.Linear(width, 1))
+        self.head = nn.Sequential(*layers)
+
+    # ---- once per pair ---------------------------------------------------------------------------
+    @staticmethod
+    def geometry(src: TwoLevel, tgt: TwoLevel, t: float, k: int, device="cpu") -> PairGeometry:
+        """Tensors and neighbour grids of a pair; independent of the poses and the parameters."""
+        def T(a):
+            return torch.as_tensor(np.asarray(a, dtype=np.float32), device=device)
+
+        def side(a: TwoLevel, b: TwoLevel) -> Side:
+            return Side(cxyz=T(a.coarse_xyz), cnorm=T(a.coarse_normals), cdesc=T(a.coarse_desc),
+                        fnorm=T(b.fine_normals), fdesc=T(b.fine_desc),
+                        knn=RadiusKNN(T(b.fine_xyz), t, k))
+
+        return PairGeometry(s2t=side(src, tgt), t2s=side(tgt, src), t=float(t))
+
+    def _encode_side(self, s: Side) -> SideCode:
+        a = self.arch
+        dh = a.d // a.heads
+        Fc = self.embed_coarse(s.cdesc)
+        Ff = self.embed_fine(s.fdesc)
+        Q = self.wq(Fc).view(-1, a.heads, dh)
+        K = self.wk(Ff).view(-1, a.heads, dh)
+        V = self.wv(Ff) if a.mixer == "paa" else Ff
+        geo = self.geo_point.weight.t() if a.geo else Fc.new_zeros(3, a.d)
+        # One value table per head and side: B's values, A's own features, the geo map's three rows.
+        values = torch.cat([V, Fc, geo]).view(-1, a.heads, dh).transpose(0, 1).contiguous()
+        table = None
+        if not torch.is_grad_enabled() and a.mixer == "paa":
+            table = torch.einsum("ihc,jhc->ijh", Q, K).reshape(-1, a.heads) / math.sqrt(dh)
+        neg_sorted, neg_order = torch.sort(-Fc, dim=0, descending=True)
+        return SideCode(Q=Q, K=K, values=values, neg_sorted=neg_sorted, neg_order=neg_order, neg=-Fc,
+                        table=table)
+
+    def encode(self, geom: PairGeometry):
+        """Embeddings and projections of a pair (with the logit table when gradients are off)."""
+        return self._encode_side(geom.s2t), self._encode_side(geom.t2s)
+
+    # ---- per pose ----------------------------------------------------------------------------------
+    def _side(self, s: Side, code: SideCode, X: Tensor, N: Tensor, t: float) -> Tensor:
+        """Max-pooled residual (B, d) of one side for moved coarse points X and normals N (B, Nc, 3)."""
+        a = self.arch
+        H, dh = a.heads, a.d // a.heads
+        B, Nc = X.shape[:2]
+        Mf = len(s.fnorm)
+        n = B * Nc
+        dev = X.device
+        rows, cols, d2 = s.knn.query(X.reshape(-1, 3))
+        cnt = torch.bincount(rows, minlength=n)
+        # Only points with a neighbour within t get a bag; an isolated point's residual is just −F_i
+        # (pose-independent), handled by _isolated_max.
+        isolated = (cnt == 0).view(B, Nc)
+        G = self._isolated_max(code, isolated)
+        ne = torch.nonzero(cnt > 0).squeeze(1)                   # rows with neighbours, ascending
+        nr = len(ne)
+        if nr == 0:
+            return G
+        cnt_ne = _take(cnt, ne)
+        cr = torch.repeat_interleave(torch.arange(nr, device=dev), cnt_ne)   # compact row of each entry
+        i_ne = ne % Nc                                            # coarse point of each compact row
+        if a.geo:
+            u = torch.sqrt(d2.clamp(min=0)) / t
+            cos = (_take(N.reshape(-1, 3), rows) * _take(s.fnorm, cols)).sum(-1)
+        if a.mixer == "paa":
+            i = _take(i_ne, cr)
+            if code.table is not None:
+                logit = _take(code.table, i * Mf + cols)
+            else:
+                logit = (_take(code.Q, i) * _take(code.K, cols)).sum(-1) / math.sqrt(dh)
+            if a.geo:
+                logit = logit + self.geo_logit(torch.stack([u, cos], -1))
+            # Softmax over the k slots: the ones beyond t (or missing) hold zero features, i.e. logit 0
+            # and value 0, so they appear only in the denominator (k − count times exp(0)). Logits are
+            # clamped to ±LOGIT_CLAMP so exp needs no running max and the denominator stays > 0.
+            e = torch.exp(logit.clamp(-LOGIT_CLAMP, LOGIT_CLAMP))
+            den = _segment_sum(e, cr, nr) + (a.k - cnt_ne)[:, None].to(e.dtype)
+            w = e / _take(den, cr)
+            nb_cr, nb_cols, nbc = cr, cols, cnt_ne
+        else:   # nn_residual: only the nearest fine neighbour within t, weight 1
+            with torch.no_grad():
+                dmin = d2.new_full((nr,), float("inf")).scatter_reduce(0, cr, d2, "amin")
+                cand = torch.nonzero(d2 <= _take(dmin, cr)).squeeze(1)
+                first = torch.full((nr,), len(rows), device=dev, dtype=torch.long)
+                pick = first.scatter_reduce(0, _take(cr, cand), cand, "amin")
+            nb_cr, nb_cols = torch.arange(nr, device=dev), _take(cols, pick)
+            nbc = torch.ones_like(cnt_ne)
+            w = X.new_ones(nr, H)
+        # Bag r (one per head, same entries, head-specific weights and value table) holds: the weighted
+        # neighbour values, the row's own feature with weight −1 and (geo) the three rows of the geo map
+        # weighted by the row's statistics — so embedding_bag writes "attended − own + geo" directly.
+        extra = 4 if a.geo else 1
+        L = nbc + extra
+        offsets = torch.cumsum(L, 0) - L                          # (nr,) first entry of each bag
+        p = torch.arange(len(nb_cr), device=dev) - _take(torch.cumsum(nbc, 0) - nbc, nb_cr)
+        pos_self = offsets + nbc
+        pos_list = [_take(offsets, nb_cr) + p, pos_self]
+        idx_list = [nb_cols, Mf + i_ne]
+        w_list = [w, X.new_full((nr, H), -1.0)]
+        if a.geo:
+            cf = cnt_ne.to(X.dtype)
+            stats = torch.stack([cf / a.k, _segment_sum(u, cr, nr) / cf, _segment_sum(cos, cr, nr) / cf], -1)
+            g = torch.arange(3, device=dev)
+            pos_list.append((pos_self[:, None] + 1 + g).reshape(-1))
+            idx_list.append((Mf + Nc + g).repeat(nr))
+            w_list.append(stats.reshape(-1, 1).expand(-1, H))
+        pos = torch.cat(pos_list)
+        total = int(L.sum())
+        idx = torch.empty(total, dtype=torch.long, device=dev).index_put_((pos,), torch.cat(idx_list))
+        psw = X.new_zeros(H, total).index_put((torch.arange(H, device=dev)[:, None], pos[None, :]),
+                                             torch.cat(w_list).t())
+        pose = ne // Nc
+        out = [G[:, h * dh:(h + 1) * dh].index_reduce(
+                   0, pose, F.embedding_bag(idx, code.values[h], offsets, mode="sum", per_sample_weights=psw[h]),
+                   "amax", include_self=True) for h in range(H)]
+        return torch.cat(out, 1)
+
+    @staticmethod
+    def _isolated_max(code: SideCode, isolated: Tensor, top: int = 24) -> Tensor:
+        """Per pose, the channel-wise max of −F over its isolated points (−inf where none), (B, d).
+
+        −F is sorted per channel once per pair, so the max is the first isolated entry of the order:
+        only the top ``top`` entries are looked at, and only poses where none of them is isolated in
+        some channel (very high overlap) fall back to the dense masked max.
+        """
+        T = min(top, code.neg_sorted.shape[0])
+        B, d = isolated.shape[0], code.neg.shape[1]
+        ninf = code.neg.new_tensor(float("-inf"))
+        hit = _take(isolated.t(), code.neg_order[:T].reshape(-1)).view(T, d, B)     # (T, d, B)
+        out = torch.where(hit, code.neg_sorted[:T, :, None], ninf).amax(0).t()      # sorted: max = first
+        need = (~hit.any(0).t()) & isolated.any(1, keepdim=True)
+        if bool(need.any()):
+            b = torch.nonzero(need.any(1)).squeeze(1)
+            exact = torch.where(_take(isolated, b)[:, :, None], code.neg[None], ninf).amax(1)
+            out = out.index_put((b,), torch.where(_take(need, b), exact, _take(out, b)))
+        return out
+
+    def forward(self, geom: PairGeometry, code, R: Tensor, t: Tensor) -> Tensor:
+        """Logits (B,) of poses R (B, 3, 3), t (B, 3) mapping source → target."""
+        c_s2t, c_t2s = code
+        s, r = geom.s2t, geom.t2s
+        Rt = R.transpose(1, 2)
+        Xs = torch.matmul(s.cxyz, Rt) + t[:, None, :]             # source coarse → target frame
+        Ns = torch.matmul(s.cnorm, Rt)
+        Xt = torch.matmul(r.cxyz - t[:, None, :], R)              # target coarse → source frame (H⁻¹)
+        Nt = torch.matmul(r.cnorm, R)
+        pooled = []
+        if len(s.cxyz):
+            pooled.append(self._side(s, c_s2t, Xs, Ns, geom.t))
+        if len(r.cxyz):
+            pooled.append(self._side(r, c_t2s, Xt, Nt, geom.t))
+        if not pooled:
+            return R.new_zeros(len(R))
+        G = pooled[0] if len(pooled) == 1 else torch.maximum(pooled[0], pooled[1])
+        return self.head(G).squeeze(-1)
+
+    @torch.no_grad()
+    def predict(self, geom: PairGeometry, R, t, chunk: int = 64, code=None) -> np.ndarray:
+        """Sigmoid confidences (S,) of many poses, in eval mode and in chunks of ``chunk`` poses."""
+        was = self.training
+        self.eval()
+        try:
+            dev = geom.s2t.cxyz.device
+            R = torch.as_tensor(np.asarray(R, np.float32), device=dev).reshape(-1, 3, 3)
+            t = torch.as_tensor(np.asarray(t, np.float32), device=dev).reshape(-1, 3)
+            if code is None:
+                code = self.encode(geom)
+            out = [torch.sigmoid(self(geom, code, R[i:i + chunk], t[i:i + chunk]))
+                   for i in range(0, len(R), max(1, int(chunk)))]
+            return torch.cat(out).cpu().numpy() if out else np.zeros(0, np.float32)
+        finally:
+            self.train(was)
+
+
+def clip_gradients(model: nn.Module, max_norm: float) -> float:
+    """Gradient-norm clipping (here so that train.py need not touch torch.nn)."""
+    return float(nn.utils.clip_grad_norm_(model.parameters(), max_norm))

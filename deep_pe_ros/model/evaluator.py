@@ -1,0 +1,70 @@
+"""Deep-PE as a pipeline evaluator: confidences of candidate poses from a trained network.
+
+Per pair, everything that does not depend on the pose — two-level features, neighbour grids, the
+embedded features, K/V projections and the query·key logit table — is computed once and kept in
+``ctx.cache``; the candidates are then scored in chunks of ``chunk`` poses.
+"""
+
+from __future__ import annotations
+
+import itertools
+import time
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from ..structures import Candidates, Scores
+from .weights import WeightsError, default_weights_path, load_weights, resolve_device
+
+_TOKENS = itertools.count()
+
+
+class DeepPEEvaluator:
+    """``score`` returns sigmoid confidences (higher is better) as both score and confidence."""
+
+    name = "deep_pe"
+    has_confidence = True
+
+    def __init__(self, config, weights: str | Path | None = None, device: str | None = None,
+                 chunk: int = 64):
+        path = weights or getattr(config, "weights", "") or default_weights_path(config.preset)
+        self.path = Path(path)
+        self.device = resolve_device(device or config.device)
+        self.model, self.meta = load_weights(self.path, self.device)
+        self.arch = self.model.arch
+        self.extractor = self.arch.extractor()
+        self.chunk = int(chunk)
+        self._token = next(_TOKENS)     # cache key of this model's per-pair encodings
+        self.timings_ms: dict = {}
+
+    def prepare(self, ctx):
+        """Pose-independent state of a pair for this model (memoised in ctx.cache)."""
+        key = f"deep_pe/state/{self._token}"
+        hit = ctx.cache.get(key)
+        if hit is not None:
+            return hit
+        t0 = time.perf_counter()
+        src, tgt = self.extractor.extract(ctx)
+        t1 = time.perf_counter()
+        with torch.no_grad():
+            geom = self.model.geometry(src, tgt, ctx.config.t, self.arch.k, self.device)
+            code = self.model.encode(geom)
+        ctx.cache[key] = (geom, code)
+        self.timings_ms["extract"] = (t1 - t0) * 1e3
+        self.timings_ms["encode"] = (time.perf_counter() - t1) * 1e3
+        return ctx.cache[key]
+
+    def score(self, candidates: Candidates, ctx) -> Scores:
+        if len(candidates) == 0:
+            return Scores(score=np.zeros(0), confidence=np.zeros(0))
+        geom, code = self.prepare(ctx)
+        t0 = time.perf_counter()
+        conf = self.model.predict(geom, candidates.R, candidates.t, self.chunk, code).astype(np.float64)
+        self.timings_ms["score"] = (time.perf_counter() - t0) * 1e3
+        if not np.isfinite(conf).all():     # never hand NaN to the selector
+            conf = np.nan_to_num(conf, nan=0.0)
+        return Scores(score=conf, confidence=conf.copy())
+
+
+__all__ = ["DeepPEEvaluator", "WeightsError"]

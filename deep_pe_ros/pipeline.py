@@ -1,0 +1,183 @@
+"""The registration pipeline: clouds → FPFH → matches → SC2-PCR candidates → evaluator → Result.
+
+``prepare`` does everything that does not depend on the evaluator, so the benchmark can let every
+evaluator choose from the very same candidates; ``select`` is the evaluator's turn plus the final
+refinement. ``register`` is the two together, and ``verify`` scores an external hypothesis (e.g. a
+SLAM loop closure) among the registration's own candidates.
+"""
+
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass, field
+from typing import Dict, Optional, Union
+
+import numpy as np
+
+from . import features as feat
+from . import matching, sc2pcr
+from .clouds import clean
+from .config import Config, preset
+from .evaluators import Evaluator, PairContext, correspondence_count, get_evaluator
+from .structures import Candidates, Cloud, Result
+
+CloudLike = Union[Cloud, np.ndarray]
+
+
+def _as_cloud(c: CloudLike, what: str) -> Cloud:
+    if isinstance(c, Cloud):
+        return Cloud(points=clean(c.points, what), frame=c.frame, viewpoint=c.viewpoint, sensor=c.sensor)
+    return Cloud(points=clean(c, what))
+
+
+@dataclass
+class Prepared:
+    """A pair ready for any evaluator: context, every SC2-PCR candidate and its correspondence count."""
+
+    ctx: PairContext
+    candidates: Candidates
+    cc: np.ndarray
+    timings_ms: Dict[str, float] = field(default_factory=dict)
+    num_hypotheses: int = 0
+
+
+def _ms(t0: float) -> float:
+    return (time.perf_counter() - t0) * 1000.0
+
+
+def prepare(source: CloudLike, target: CloudLike, config: Config, hypotheses: Optional[np.ndarray] = None,
+            need_knn: bool = False) -> Prepared:
+    """Features, correspondences and candidates for one pair; ``hypotheses`` (H×4×4) join the candidates."""
+    src = _as_cloud(source, "source")
+    tgt = _as_cloud(target, "target")
+    timings = {}
+    t0 = time.perf_counter()
+    fs = feat.from_config(src.points, config, src.viewpoint, "source")
+    ft = feat.from_config(tgt.points, config, tgt.viewpoint, "target")
+    timings["features"] = _ms(t0)
+    t0 = time.perf_counter()
+    k_rel = config.fs_tcd_k_rel if (need_knn or config.evaluator == "fs_tcd") else 0
+    corr = matching.match(fs, ft, config.max_correspondences, config.mutual, k_rel, config.seed)
+    timings["matching"] = _ms(t0)
+    t0 = time.perf_counter()
+    cands = sc2pcr.generate(corr.P, corr.Q, config.d_thr, config.nms_radius, config.seed_ratio,
+                            config.k1, config.k2, config.n_pow, device=config.device)
+    timings["sc2pcr"] = _ms(t0)
+    n_hyp = 0
+    if hypotheses is not None and len(hypotheses):
+        hyp = Candidates.from_transforms(np.asarray(hypotheses, dtype=np.float64))
+        n_hyp = len(hyp)
+        cands = cands.concat(hyp)
+    ctx = PairContext(source=fs, target=ft, corr=corr, config=config, source_cloud=src, target_cloud=tgt)
+    cc = correspondence_count(ctx.residuals(cands), config.inlier_threshold) if len(cands) else np.zeros(0)
+    return Prepared(ctx=ctx, candidates=cands, cc=cc, timings_ms=timings, num_hypotheses=n_hyp)
+
+
+def shortlist(cc: np.ndarray, config: Config, num_hypotheses: int = 0) -> np.ndarray:
+    """δ pre-selection: the top ⌈δ·|H|⌉ SC2-PCR candidates by CC, plus every external hypothesis."""
+    n = len(cc) - num_hypotheses
+    if n <= 0:
+        return np.arange(len(cc))
+    keep = np.argsort(-cc[:n], kind="stable")[:config.shortlist_size(n)]
+    return np.concatenate([keep, np.arange(n, len(cc))]).astype(np.int64)
+
+
+def select(prep: Prepared, evaluator: Evaluator, config: Optional[Config] = None) -> Result:
+    """Let ``evaluator`` choose among the shortlisted candidates, refine the winner, judge failure."""
+    cfg = config or prep.ctx.config
+    ctx = prep.ctx
+    timings = dict(prep.timings_ms)
+    N = len(ctx.corr)
+    fail_result = Result(transform=np.eye(4), confidence=0.0 if evaluator.has_confidence else None,
+                         failed=True, evaluator=evaluator.name, candidates=prep.candidates, cc=prep.cc,
+                         shortlist=np.zeros(0, np.int64), scores=np.zeros(0), confidences=None, best=-1,
+                         num_correspondences=N, timings_ms=timings)
+    if len(prep.candidates) == 0:
+        fail_result.reason = f"too few correspondences ({N})"
+        timings.setdefault("evaluation", 0.0)
+        timings.setdefault("refine", 0.0)
+        return fail_result
+    t0 = time.perf_counter()
+    sl = shortlist(prep.cc, cfg, prep.num_hypotheses)
+    sub = prep.candidates.subset(sl)
+    scores = evaluator.score(sub, ctx)
+    order = np.lexsort((np.arange(len(sl)), -scores.score))     # ties → higher-CC (earlier) candidate
+    pick = int(order[0])
+    best = int(sl[pick])
+    timings["evaluation"] = _ms(t0)
+    t0 = time.perf_counter()
+    start = getattr(evaluator, "refined", None)
+    T0 = start[pick] if start is not None else prep.candidates.T[best]
+    T = sc2pcr.refine(T0, ctx.corr.P, ctx.corr.Q, cfg.refine_threshold, cfg.refine_iters)
+    r = np.linalg.norm(ctx.corr.P.astype(np.float64) @ T[:3, :3].T + T[:3, 3] - ctx.corr.Q, axis=1)
+    inliers = int((r < cfg.inlier_threshold).sum())
+    timings["refine"] = _ms(t0)
+    conf = None
+    reason = ""
+    if scores.confidence is not None:
+        conf = float(scores.confidence[pick])
+        failed = conf < cfg.lambda_
+        if failed:
+            reason = f"confidence {conf:.3f} below lambda {cfg.lambda_:.3f}"
+    else:
+        failed = inliers < cfg.min_inliers
+        if failed:
+            reason = f"only {inliers} inliers (min_inliers {cfg.min_inliers})"
+    return Result(transform=T, confidence=conf, failed=failed, evaluator=evaluator.name,
+                  candidates=prep.candidates, cc=prep.cc, shortlist=sl, scores=scores.score,
+                  confidences=scores.confidence, best=best, num_correspondences=N, timings_ms=timings,
+                  reason=reason, inlier_fraction=inliers / max(N, 1))
+
+
+class Pipeline:
+    """A configured registration: holds the evaluator (and its weights) across pairs."""
+
+    def __init__(self, config: Optional[Config] = None, evaluator: Optional[Evaluator] = None):
+        self._config = (config or preset("indoor")).validate()
+        self._evaluator = evaluator or get_evaluator(self._config.evaluator, self._config)
+
+    @property
+    def config(self) -> Config:
+        return self._config
+
+    @config.setter
+    def config(self, new: Config) -> None:
+        """Swap parameters for the next pair; rebuild the evaluator only when its identity changes."""
+        new.validate()
+        old = self._config
+        if (new.evaluator, new.weights, new.device, new.preset) != (old.evaluator, old.weights, old.device,
+                                                                   old.preset):
+            self._evaluator = get_evaluator(new.evaluator, new)
+        else:
+            self._evaluator.config = new
+        self._config = new
+
+    @property
+    def evaluator(self) -> Evaluator:
+        return self._evaluator
+
+    def register(self, source: CloudLike, target: CloudLike, hypotheses: Optional[np.ndarray] = None) -> Result:
+        t0 = time.perf_counter()
+        prep = prepare(source, target, self._config, hypotheses)
+        res = select(prep, self._evaluator, self._config)
+        res.timings_ms["total"] = _ms(t0)
+        return res
+
+    def verify(self, source: CloudLike, target: CloudLike, T_guess: np.ndarray):
+        """Score an external hypothesis among the pair's own candidates.
+
+        Returns (score of the hypothesis, its confidence or None, the registration Result whose best
+        candidate is the comparison).
+        """
+        res = self.register(source, target, hypotheses=np.asarray(T_guess, dtype=np.float64)[None])
+        idx = len(res.candidates) - 1
+        return res.candidate_score(idx), res.candidate_confidence(idx), res
+
+
+def register(source: CloudLike, target: CloudLike, config: Optional[Config] = None) -> Result:
+    """One-shot registration (builds the evaluator each call; keep a Pipeline for streams)."""
+    return Pipeline(config).register(source, target)
+
+
+def verify(source: CloudLike, target: CloudLike, T_guess: np.ndarray, config: Optional[Config] = None):
+    return Pipeline(config).verify(source, target, T_guess)

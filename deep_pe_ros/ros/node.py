@@ -1,0 +1,573 @@
+"""register_node: registers a source PointCloud2 against a target PointCloud2 online.
+
+A thin adapter: clouds are decoded and paired in the executor's callbacks, registration runs in one
+worker thread (so parameter services and subscriptions stay responsive), and each pair's result goes
+out as a TransformStamped, a confidence and a failure flag stamped with the source cloud's stamp.
+See docs/node.md for topics, parameters, QoS and the confidence definition.
+"""
+
+from __future__ import annotations
+
+import re
+import sys
+import threading
+import time
+from collections import deque
+from dataclasses import dataclass, field
+from typing import Callable, Deque, Dict, List, Optional
+
+import numpy as np
+from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus, KeyValue
+from geometry_msgs.msg import TransformStamped
+from rcl_interfaces.msg import SetParametersResult
+from rclpy.event_handler import SubscriptionEventCallbacks
+from rclpy.node import Node
+from rclpy.parameter import Parameter
+from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy
+from sensor_msgs.msg import PointCloud2
+from std_msgs.msg import Bool, Float32
+
+from deep_pe_ros.config import ConfigError
+from deep_pe_ros.geometry import matrix_to_quaternion, transform_points
+from deep_pe_ros.ros import params as P
+from deep_pe_ros.ros.pointcloud2 import PointCloudError, read_xyz, to_pointcloud2
+from deep_pe_ros.structures import Cloud
+
+NODE_NAME = "register_node"
+
+USAGE = """usage: register_node [-h] [--ros-args -p NAME:=VALUE ... --params-file FILE ...]
+
+Registers each source cloud against a target cloud (SC2-PCR candidates, picked by an evaluator) and
+publishes the source->target transform, a confidence in [0, 1] and a failure flag.
+
+Subscribes:  source_cloud, target_cloud       sensor_msgs/PointCloud2 (remap them)
+Publishes:   ~/transform                      geometry_msgs/TransformStamped (target <- source)
+             ~/confidence                     std_msgs/Float32
+             ~/failure                        std_msgs/Bool
+             ~/aligned_cloud                  sensor_msgs/PointCloud2 (publish_aligned_cloud)
+             /diagnostics                     diagnostic_msgs/DiagnosticArray (1 Hz)
+
+Parameters:
+{params}
+"""
+
+
+# --------------------------------------------------------------------------------------------------
+# Pairing: plain Python (no ROS types), so it is unit-tested directly.
+# --------------------------------------------------------------------------------------------------
+@dataclass
+class Entry:
+    """One received cloud: its header and either its points or why it could not be decoded."""
+
+    stamp_ns: int
+    frame: str
+    header: object
+    points: Optional[np.ndarray] = None
+    error: str = ""
+    received: float = field(default_factory=time.monotonic)
+
+
+@dataclass
+class Pair:
+    """A source and the target it is registered against."""
+
+    source: Entry
+    target: Entry
+    formed: float = field(default_factory=time.monotonic)
+
+
+class Pairer:
+    """Forms pairs from incoming clouds in ``synchronized`` or ``latest_target`` mode.
+
+    synchronized: a new cloud pairs with the buffered cloud of the other topic whose stamp is closest,
+    if within ``slop_ns``; buffered clouds older than a formed pair (minus slop) can no longer pair in
+    order and are discarded. latest_target: every source pairs with the newest target; a source that
+    arrives before any target waits (only the newest one) until a target comes.
+    """
+
+    def __init__(self, mode: str = "synchronized", slop_ns: int = 50_000_000, keep: int = 8):
+        self.mode, self.slop_ns = mode, int(slop_ns)
+        self.sources: Deque[Entry] = deque()
+        self.targets: Deque[Entry] = deque()
+        self.latest_target: Optional[Entry] = None
+        self.pending_source: Optional[Entry] = None
+        self.keep = keep
+        self.unpaired = 0   # clouds discarded without ever forming a pair
+
+    def reset(self, mode: Optional[str] = None, slop_ns: Optional[int] = None) -> None:
+        self.mode = mode or self.mode
+        self.slop_ns = self.slop_ns if slop_ns is None else int(slop_ns)
+        self.unpaired += len(self.sources) + len(self.targets)
+        self.sources.clear()
+        self.targets.clear()
+        if self.mode != "latest_target":
+            self.latest_target, self.pending_source = None, None
+
+    def add_source(self, e: Entry) -> Optional[Pair]:
+        if self.mode == "latest_target":
+            if self.latest_target is None:
+                self.unpaired += self.pending_source is not None
+                self.pending_source = e
+                return None
+            return Pair(e, self.latest_target)
+        t = self._take_match(e, self.targets)
+        if t is None:
+            self._buffer(self.sources, e)
+            return None
+        return Pair(e, t)
+
+    def add_target(self, e: Entry) -> Optional[Pair]:
+        if self.mode == "latest_target":
+            self.latest_target = e
+            if self.pending_source is not None:
+                s, self.pending_source = self.pending_source, None
+                return Pair(s, e)
+            return None
+        s = self._take_match(e, self.sources)
+        if s is None:
+            self._buffer(self.targets, e)
+            return None
+        return Pair(s, e)
+
+    def _buffer(self, buf: Deque[Entry], e: Entry) -> None:
+        buf.append(e)
+        while len(buf) > self.keep:
+            buf.popleft()
+            self.unpaired += 1
+
+    def _take_match(self, e: Entry, others: Deque[Entry]) -> Optional[Entry]:
+        if not others:
+            return None
+        best = min(others, key=lambda o: abs(o.stamp_ns - e.stamp_ns))
+        if abs(best.stamp_ns - e.stamp_ns) > self.slop_ns:
+            return None
+        others.remove(best)
+        horizon = min(best.stamp_ns, e.stamp_ns) - self.slop_ns
+        for buf in (self.sources, self.targets):
+            stale = [o for o in buf if o.stamp_ns < horizon]
+            for o in stale:
+                buf.remove(o)
+            self.unpaired += len(stale)
+        return best
+
+
+def confidence_of(res) -> float:
+    """Published confidence in [0, 1].
+
+    The evaluator's calibrated confidence when it has one (Deep-PE); otherwise a proxy: the fraction
+    of putative correspondences that are inliers of the chosen pose (its correspondence count over
+    all correspondences). 0 when no pose was chosen.
+    """
+    conf = getattr(res, "confidence", None)
+    if conf is not None and np.isfinite(conf):
+        return float(np.clip(conf, 0.0, 1.0))
+    best, n = int(getattr(res, "best", -1)), int(getattr(res, "num_correspondences", 0) or 0)
+    cc = getattr(res, "cc", None)
+    if best < 0 or n <= 0 or cc is None or best >= len(cc):
+        return 0.0
+    return float(np.clip(float(cc[best]) / n, 0.0, 1.0))
+
+
+class KeyedThrottle:
+    """Per-kind rate limit for warnings: one line per kind of problem per period, with a skip count.
+
+    rclpy's ``throttle_duration_sec`` keys on the call site, so one malformed kind would hide another.
+    """
+
+    def __init__(self, period_s: float = 5.0):
+        self.period_s = period_s
+        self._last: Dict[str, float] = {}
+        self._skipped: Dict[str, int] = {}
+
+    def __call__(self, log: Callable[[str], None], key: str, msg: str) -> bool:
+        key = re.sub(r"\d+", "#", key)
+        now = time.monotonic()
+        if now - self._last.get(key, -1e18) < self.period_s:
+            self._skipped[key] = self._skipped.get(key, 0) + 1
+            return False
+        skipped = self._skipped.pop(key, 0)
+        self._last[key] = now
+        log(msg + (f" ({skipped} similar suppressed)" if skipped else ""))
+        return True
+
+
+# --------------------------------------------------------------------------------------------------
+# The node
+# --------------------------------------------------------------------------------------------------
+class StartupError(RuntimeError):
+    """The node cannot run with the given parameters or weights; the message is one line."""
+
+
+class RegisterNode(Node):
+    """Subscribes two clouds, registers pairs in a worker thread, publishes pose/confidence/failure."""
+
+    def __init__(self, **kwargs):
+        super().__init__(NODE_NAME, allow_undeclared_parameters=False,
+                         automatically_declare_parameters_from_overrides=False, **kwargs)
+        self._throttle = KeyedThrottle(5.0)
+        self._declare_parameters()
+        values = self._values()
+        try:
+            self._cfg = P.config_from(values)
+        except ConfigError as e:
+            raise StartupError(str(e)) from None
+        self._pipe = self._make_pipeline(self._cfg)
+        self._run_cfg = self._cfg       # the Config the worker's pipeline runs with
+        self._next_pipe = None          # rebuilt by a parameter change, swapped in by the worker
+        self._next_cfg = None
+        self._candidate = None
+        self._pairing_lock = threading.Lock()
+        self._pairer = Pairer(values["pairing"], int(values["sync_slop"] * 1e9))
+        self._last_target_key = None
+        self._stats = dict(source_clouds=0, target_clouds=0, malformed_clouds=0, pairs_formed=0,
+                           pairs_processed=0, pairs_dropped=0, pairs_failed=0)
+        self._last: Dict[str, object] = {}
+
+        live = QoSProfile(depth=5, history=HistoryPolicy.KEEP_LAST,
+                          reliability=(ReliabilityPolicy.RELIABLE if values["reliable_qos"]
+                                       else ReliabilityPolicy.BEST_EFFORT),
+                          durability=DurabilityPolicy.VOLATILE)
+        self._latched_qos = QoSProfile(depth=1, history=HistoryPolicy.KEEP_LAST,
+                                       reliability=ReliabilityPolicy.RELIABLE,
+                                       durability=DurabilityPolicy.TRANSIENT_LOCAL)
+        self._latched_sub = None
+        self.create_subscription(PointCloud2, "source_cloud", self._on_source, live)
+        self.create_subscription(PointCloud2, "target_cloud", self._on_target, live)
+        self._update_latched_subscription(values["pairing"])
+        self._pub_tf = self.create_publisher(TransformStamped, "~/transform", 10)
+        self._pub_conf = self.create_publisher(Float32, "~/confidence", 10)
+        self._pub_fail = self.create_publisher(Bool, "~/failure", 10)
+        self._pub_aligned = self.create_publisher(PointCloud2, "~/aligned_cloud", 2)
+        self._pub_diag = self.create_publisher(DiagnosticArray, "/diagnostics", 10)
+        self.create_timer(1.0, self._publish_diagnostics)
+
+        self._cv = threading.Condition()
+        self._slot: Optional[Pair] = None
+        self._busy = False
+        self._stop = False
+        self._worker = threading.Thread(target=self._work, name="registration", daemon=True)
+        self._worker.start()
+
+        self.add_pre_set_parameters_callback(self._expand_preset)
+        self.add_on_set_parameters_callback(self._validate_parameters)
+        self.add_post_set_parameters_callback(self._apply_parameters)
+        self.get_logger().info(
+            f"ready: evaluator={self._cfg.evaluator} config={self._cfg.preset} "
+            f"voxel={self._cfg.voxel_size:g} m pairing={values['pairing']} "
+            f"qos={'reliable' if values['reliable_qos'] else 'best_effort'}")
+
+    # ---------------------------------------------------------------- parameters
+    def _declare_parameters(self) -> None:
+        """Declare every row of the table; fail on parameter overrides nobody declared."""
+        first = P.BY_NAME["config"]
+        name = self.declare_parameter(first.name, "indoor", P.descriptor(first)).value
+        bad = P.check_choice("config", name)
+        if bad:
+            raise StartupError(bad)
+        base = P.preset(name)
+        for p in P.PARAMS[1:]:
+            self.declare_parameter(p.name, p.default_from(base), P.descriptor(p))
+        for p in P.PARAMS:
+            bad = P.check_choice(p.name, self.get_parameter(p.name).value)
+            if bad:
+                raise StartupError(bad)
+        # rclpy silently ignores overrides (params file, -p) for undeclared names; a typo in a
+        # params file would go unnoticed, so refuse them. _parameter_overrides holds exactly the
+        # overrides addressed to this node (rclpy keeps no public accessor).
+        overrides = getattr(self, "_parameter_overrides", {})
+        unknown = sorted(n for n in overrides if not self.has_parameter(n))
+        if unknown:
+            raise StartupError(f"unknown parameter(s) {', '.join(unknown)} "
+                               f"(declared: {', '.join(p.name for p in P.PARAMS)})")
+
+    def _values(self, changes: Optional[List[Parameter]] = None) -> Dict[str, object]:
+        values = {p.name: self.get_parameter(p.name).value for p in P.PARAMS}
+        for c in changes or []:
+            values[c.name] = c.value
+        return values
+
+    def _make_pipeline(self, cfg):
+        from deep_pe_ros.pipeline import Pipeline
+
+        try:
+            return Pipeline(cfg)
+        except (ConfigError, RuntimeError, OSError, ValueError, ImportError) as e:
+            msg = str(e).strip().splitlines()[0] if str(e).strip() else type(e).__name__
+            raise StartupError(f"cannot create pipeline ({cfg.evaluator}): {msg}") from None
+
+    def _expand_preset(self, changes: List[Parameter]) -> List[Parameter]:
+        """Setting ``config`` also resets the preset-derived parameters (unless set alongside)."""
+        out = list(changes)
+        names = {c.name for c in changes}
+        for c in changes:
+            if c.name == "config" and P.check_choice("config", c.value) is None:
+                for name, value in P.preset_values(c.value).items():
+                    if name not in names:
+                        out.append(Parameter(name, value=value))
+        return out
+
+    def _validate_parameters(self, changes: List[Parameter]) -> SetParametersResult:
+        """Accept a change only if the resulting Config validates and its pipeline can be built."""
+        values = self._values(changes)
+        for c in changes:
+            bad = P.check_choice(c.name, c.value)
+            if bad:
+                return SetParametersResult(successful=False, reason=bad)
+        try:
+            cfg = P.config_from(values)
+        except ConfigError as e:
+            return SetParametersResult(successful=False, reason=str(e))
+        pipe = None
+        if any(getattr(cfg, f) != getattr(self._cfg, f) for f in ("evaluator", "weights", "device")):
+            try:
+                pipe = self._make_pipeline(cfg)   # loads weights now, so a bad path is refused
+            except StartupError as e:
+                return SetParametersResult(successful=False, reason=str(e))
+        self._candidate = (cfg, pipe)
+        return SetParametersResult(successful=True)
+
+    def _apply_parameters(self, changes: List[Parameter]) -> None:
+        """Hand the accepted Config (and a rebuilt pipeline) to the worker for its next pair."""
+        cand, self._candidate = getattr(self, "_candidate", None), None
+        if cand is not None:
+            cfg, pipe = cand
+            with self._cv:
+                self._cfg = cfg
+                if pipe is not None:
+                    self._next_pipe, self._next_cfg = pipe, None
+                elif self._next_pipe is not None:
+                    self._next_pipe.config = cfg
+                else:
+                    self._next_cfg = cfg
+        if {c.name for c in changes} & {"pairing", "sync_slop"}:
+            v = self._values()
+            with self._pairing_lock:
+                self._pairer.reset(v["pairing"], int(v["sync_slop"] * 1e9))
+            self._update_latched_subscription(v["pairing"])
+        self.get_logger().info("parameters set: " + ", ".join(f"{c.name}={c.value!r}" for c in changes))
+
+    def _update_latched_subscription(self, pairing: str) -> None:
+        """latest_target also subscribes the target reliable + transient-local, to get a latched map.
+
+        No single QoS receives both: a volatile subscription gets no history from a transient-local
+        publisher, and a transient-local one is incompatible with volatile publishers. So the live
+        subscription serves ordinary publishers and this one a latched target published before the
+        node started (the duplicate copy is skipped in _on_target). Its incompatible-QoS event with
+        volatile publishers is expected and silenced here.
+        """
+        want = pairing == "latest_target"
+        if want and self._latched_sub is None:
+            self._latched_sub = self.create_subscription(
+                PointCloud2, "target_cloud", self._on_target, self._latched_qos,
+                event_callbacks=SubscriptionEventCallbacks(incompatible_qos=lambda _e: None,
+                                                           use_default_callbacks=False))
+        elif not want and self._latched_sub is not None:
+            self.destroy_subscription(self._latched_sub)
+            self._latched_sub = None
+
+    # ---------------------------------------------------------------- input
+    def _warn(self, key: str, msg: str) -> None:
+        self._throttle(self.get_logger().warning, key, msg)
+
+    def _decode(self, msg: PointCloud2, topic: str) -> Entry:
+        stamp_ns = int(msg.header.stamp.sec) * 1_000_000_000 + int(msg.header.stamp.nanosec)
+        e = Entry(stamp_ns=stamp_ns, frame=msg.header.frame_id, header=msg.header)
+        try:
+            e.points = read_xyz(msg)
+        except PointCloudError as err:
+            e.error = f"{topic}: {err}"
+            self._stats["malformed_clouds"] += 1
+            self._warn(topic + str(err), f"unusable {topic} (stamp {stamp_ns * 1e-9:.3f}): {err}")
+        if not e.frame:
+            self._warn(topic + "frame", f"{topic} has an empty header.frame_id; outputs will carry "
+                       "an empty frame too")
+        return e
+
+    def _on_source(self, msg: PointCloud2) -> None:
+        self._stats["source_clouds"] += 1
+        e = self._decode(msg, "source_cloud")
+        with self._pairing_lock:
+            pair = self._pairer.add_source(e)
+        if pair is not None:
+            self._dispatch(pair)
+
+    def _on_target(self, msg: PointCloud2) -> None:
+        # In latest_target mode both target subscriptions deliver a cloud from a reliable
+        # transient-local publisher; the second copy is skipped.
+        key = (msg.header.stamp.sec, msg.header.stamp.nanosec, msg.header.frame_id, msg.width,
+               msg.height, len(msg.data))
+        if key == self._last_target_key:
+            return
+        self._last_target_key = key
+        self._stats["target_clouds"] += 1
+        e = self._decode(msg, "target_cloud")
+        with self._pairing_lock:
+            pair = self._pairer.add_target(e)
+        if pair is not None:
+            self._dispatch(pair)
+
+    def _dispatch(self, pair: Pair) -> None:
+        """Queue a pair for the worker (one slot: a newer pair replaces a waiting one)."""
+        self._stats["pairs_formed"] += 1
+        bad = pair.source.error or pair.target.error
+        if bad:
+            self._publish_failure(pair, bad)
+            return
+        with self._cv:
+            if self._slot is not None:
+                self._stats["pairs_dropped"] += 1
+            self._slot = pair
+            self._cv.notify()
+
+    # ---------------------------------------------------------------- worker
+    def _work(self) -> None:
+        while True:
+            with self._cv:
+                while self._slot is None and not self._stop:
+                    self._cv.wait()
+                if self._stop:
+                    return
+                pair, self._slot = self._slot, None
+                self._busy = True
+                if self._next_pipe is not None:
+                    self._pipe, self._run_cfg, self._next_pipe = self._next_pipe, self._cfg, None
+                if self._next_cfg is not None:
+                    self._pipe.config = self._run_cfg = self._next_cfg
+                    self._next_cfg = None
+                pipe, cfg = self._pipe, self._run_cfg
+            try:
+                self._process(pair, pipe, cfg)
+            except Exception as err:  # the node must outlive any single pair
+                if self._stop:
+                    return
+                reason = f"{type(err).__name__}: {err}".splitlines()[0]
+                self._warn("worker" + type(err).__name__, f"registration raised {reason}")
+                self._publish_failure(pair, reason)
+            finally:
+                with self._cv:
+                    self._busy = False
+
+    def _process(self, pair: Pair, pipe, cfg) -> None:
+        src, tgt = pair.source, pair.target
+        try:
+            res = pipe.register(Cloud(points=src.points, frame=src.frame),
+                                Cloud(points=tgt.points, frame=tgt.frame))
+        except ValueError as err:
+            reason = str(err).splitlines()[0] if str(err) else "cannot register"
+            self._warn("register" + reason, f"pair at stamp {src.stamp_ns * 1e-9:.3f} not registered: "
+                       f"{reason}")
+            self._publish_failure(pair, reason)
+            return
+        conf = confidence_of(res)
+        failed = bool(res.failed) or conf < cfg.lambda_
+        reason = res.reason or (f"confidence {conf:.3f} < lambda {cfg.lambda_:g}" if failed else "")
+        if not failed:
+            self._pub_tf.publish(self._transform_msg(pair, res.transform))
+            if self.get_parameter("publish_aligned_cloud").value:
+                moved = transform_points(res.transform, src.points)
+                self._pub_aligned.publish(to_pointcloud2(moved, tgt.frame, src.header.stamp))
+        self._pub_conf.publish(Float32(data=conf))
+        self._pub_fail.publish(Bool(data=failed))
+        with self._cv:
+            self._stats["pairs_processed"] += 1
+            self._stats["pairs_failed"] += failed
+            self._last = dict(latency_ms=(time.monotonic() - pair.formed) * 1e3, confidence=conf,
+                              failed=failed, reason=reason, timings=dict(res.timings_ms or {}),
+                              correspondences=int(res.num_correspondences or 0))
+        if failed:
+            self._warn("failed", f"pair at stamp {src.stamp_ns * 1e-9:.3f} failed: {reason}")
+
+    def _publish_failure(self, pair: Pair, reason: str) -> None:
+        self._pub_conf.publish(Float32(data=0.0))
+        self._pub_fail.publish(Bool(data=True))
+        with self._cv:
+            self._stats["pairs_failed"] += 1
+            self._last = dict(latency_ms=(time.monotonic() - pair.formed) * 1e3, confidence=0.0,
+                              failed=True, reason=reason, timings={}, correspondences=0)
+
+    def _transform_msg(self, pair: Pair, T: np.ndarray) -> TransformStamped:
+        m = TransformStamped()
+        m.header.stamp = pair.source.header.stamp
+        m.header.frame_id = pair.target.frame
+        m.child_frame_id = pair.source.frame
+        T = np.asarray(T, dtype=np.float64)
+        m.transform.translation.x, m.transform.translation.y, m.transform.translation.z = (
+            float(v) for v in T[:3, 3])
+        q = matrix_to_quaternion(T[:3, :3])
+        r = m.transform.rotation
+        r.x, r.y, r.z, r.w = (float(v) for v in q)
+        return m
+
+    # ---------------------------------------------------------------- diagnostics
+    def _publish_diagnostics(self) -> None:
+        with self._cv:
+            stats, last = dict(self._stats), dict(self._last)
+            queued, busy = self._slot is not None, self._busy
+        with self._pairing_lock:
+            stats["clouds_unpaired"] = self._pairer.unpaired
+        st = DiagnosticStatus(name=f"{self.get_name()}: registration", hardware_id="")
+        st.level = DiagnosticStatus.WARN if last.get("failed") else DiagnosticStatus.OK
+        st.message = ("last pair failed: " + str(last.get("reason", ""))) if last.get("failed") else (
+            "ok" if last else "waiting for clouds")
+        kv = [KeyValue(key=k, value=str(v)) for k, v in stats.items()]
+        kv += [KeyValue(key="queued", value=str(int(queued))), KeyValue(key="busy", value=str(int(busy))),
+               KeyValue(key="evaluator", value=self._cfg.evaluator)]
+        if last:
+            kv += [KeyValue(key="last_latency_ms", value=f"{last['latency_ms']:.1f}"),
+                   KeyValue(key="last_confidence", value=f"{last['confidence']:.4f}"),
+                   KeyValue(key="last_correspondences", value=str(last["correspondences"]))]
+            kv += [KeyValue(key=f"time_{k}_ms", value=f"{v:.1f}") for k, v in last["timings"].items()]
+        st.values = kv
+        arr = DiagnosticArray(status=[st])
+        arr.header.stamp = self.get_clock().now().to_msg()
+        self._pub_diag.publish(arr)
+
+    def destroy_node(self):
+        with self._cv:
+            self._stop = True
+            self._cv.notify_all()
+        self._worker.join(timeout=5.0)
+        return super().destroy_node()
+
+
+def usage() -> str:
+    return USAGE.format(params=P.usage())
+
+
+def main(args: Optional[List[str]] = None) -> int:
+    """Console script ``register_node``: spin until Ctrl-C; exit 1 with one line if it cannot start."""
+    argv = list(sys.argv if args is None else args)
+    user = argv[1:]
+    if "--ros-args" in user:
+        user = user[:user.index("--ros-args")]
+    if any(a in ("-h", "--help") for a in user):
+        print(usage())
+        return 0
+    if user:
+        print(f"{NODE_NAME}: unexpected argument(s) {' '.join(user)}\n\n{usage()}", file=sys.stderr)
+        return 2
+
+    import rclpy
+    from rclpy.executors import ExternalShutdownException
+
+    rclpy.init(args=argv)
+    node = None
+    try:
+        try:
+            node = RegisterNode()
+        except Exception as err:  # one readable line instead of a traceback
+            text = str(err).strip().splitlines()[0] if str(err).strip() else type(err).__name__
+            print(f"{NODE_NAME}: cannot start: {text}", file=sys.stderr)
+            return 1
+        rclpy.spin(node)
+    except (KeyboardInterrupt, ExternalShutdownException):
+        pass
+    finally:
+        if node is not None:
+            node.destroy_node()
+        rclpy.try_shutdown()
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,126 @@
+"""The node's ROS parameters, declared from one table so names, ranges and Config fields cannot drift.
+
+Each row names the ROS parameter, the ``Config`` field it feeds (None for node-only parameters), its
+type, range or choices and a description. Defaults of Config-backed rows come from the preset chosen
+by ``config``; ``Config.validate()`` stays the final authority (ranges here only let ROS tools show and
+pre-check them).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import Any, Dict, Optional, Tuple
+
+from deep_pe_ros.config import DEVICES, EVALUATORS, PRESETS, Config, preset
+
+PAIRINGS = ("synchronized", "latest_target")
+
+
+@dataclass(frozen=True)
+class Param:
+    """One ROS parameter."""
+
+    name: str
+    kind: type                                  # float, int, str or bool
+    description: str
+    field: Optional[str] = None                 # Config field; None = node-only
+    range: Optional[Tuple[float, float]] = None  # inclusive [lo, hi] for ROS descriptors
+    choices: Tuple[str, ...] = ()
+    default: Any = None                         # node-only rows; Config rows use the preset
+    read_only: bool = False
+    preset_derived: bool = False                # reset when ``config`` changes
+
+    def default_from(self, cfg: Config) -> Any:
+        if self.field is None:
+            return self.default
+        value = getattr(cfg, self.field)
+        return self.kind(value)
+
+
+PARAMS: Tuple[Param, ...] = (
+    Param("config", str, "Preset the other pipeline parameters start from; setting it resets "
+          "voxel_size, delta, k, t, lambda and max_correspondences to the preset's values.",
+          field="preset", choices=PRESETS),
+    Param("voxel_size", float, "Down-sampling voxel (m); every metric threshold scales with it.",
+          field="voxel_size", range=(1e-4, 10.0), preset_derived=True),
+    Param("delta", float, "Fraction of SC2-PCR candidates (ranked by correspondence count) that the "
+          "evaluator scores, in (0, 1].", field="delta", range=(0.0, 1.0), preset_derived=True),
+    Param("k", int, "Deep-PE neighbours per point.", field="k", range=(1, 128), preset_derived=True),
+    Param("t", float, "Deep-PE neighbour distance threshold (m); 0 = auto (t_factor x voxel_size).",
+          field="t_m", range=(0.0, 100.0), preset_derived=True),
+    Param("lambda", float, "Confidence threshold: a pose whose confidence is below it is a failure.",
+          field="lambda_", range=(0.0, 1.0), preset_derived=True),
+    Param("max_correspondences", int, "Cap on putative feature correspondences fed to SC2-PCR.",
+          field="max_correspondences", range=(3, 1_000_000), preset_derived=True),
+    Param("evaluator", str, "Pose evaluator that picks the winning candidate.", field="evaluator",
+          choices=EVALUATORS),
+    Param("weights", str, "Deep-PE weights file; empty = the shipped default.", field="weights"),
+    Param("device", str, "Torch device for learned evaluators.", field="device", choices=DEVICES),
+    Param("pairing", str, "How clouds are paired: 'synchronized' pairs a source and a target whose stamps "
+          "differ by at most sync_slop; 'latest_target' registers every source against the newest target.",
+          choices=PAIRINGS, default="synchronized"),
+    Param("sync_slop", float, "Largest stamp difference (s) of a synchronized pair.", range=(0.0, 60.0),
+          default=0.05),
+    Param("publish_aligned_cloud", bool, "Also publish ~/aligned_cloud (the source moved into the target "
+          "frame).", default=False),
+    Param("reliable_qos", bool, "Subscribe with reliable instead of best-effort (sensor-data) QoS; "
+          "read at start only.", default=False, read_only=True),
+)
+
+BY_NAME: Dict[str, Param] = {p.name: p for p in PARAMS}
+CONFIG_PARAMS = tuple(p for p in PARAMS if p.field is not None)
+
+
+def descriptor(p: Param):
+    """rcl_interfaces ParameterDescriptor for a row (range, choices and read-only flag included)."""
+    from rcl_interfaces.msg import FloatingPointRange, IntegerRange, ParameterDescriptor, ParameterType
+
+    types = {float: ParameterType.PARAMETER_DOUBLE, int: ParameterType.PARAMETER_INTEGER,
+             str: ParameterType.PARAMETER_STRING, bool: ParameterType.PARAMETER_BOOL}
+    d = ParameterDescriptor(name=p.name, type=types[p.kind], description=p.description,
+                            read_only=p.read_only)
+    if p.choices:
+        d.additional_constraints = "one of: " + ", ".join(p.choices)
+    if p.range is not None and p.kind is float:
+        d.floating_point_range = [FloatingPointRange(from_value=float(p.range[0]),
+                                                     to_value=float(p.range[1]), step=0.0)]
+    elif p.range is not None and p.kind is int:
+        d.integer_range = [IntegerRange(from_value=int(p.range[0]), to_value=int(p.range[1]), step=1)]
+    return d
+
+
+def check_choice(name: str, value: Any) -> Optional[str]:
+    """'name: reason' when a string parameter is not one of its choices (None when fine)."""
+    p = BY_NAME.get(name)
+    if p is not None and p.choices and value not in p.choices:
+        return f"{name}: must be one of {', '.join(p.choices)} (got {value!r})"
+    return None
+
+
+def config_from(values: Dict[str, Any]) -> Config:
+    """A validated Config from ROS parameter values (``config`` picks the preset; the rest override).
+
+    Raises ConfigError "name: reason" like Config.validate().
+    """
+    name = values.get("config", "indoor")
+    overrides = {p.field: p.kind(values[p.name]) for p in CONFIG_PARAMS
+                 if p.name != "config" and p.name in values}
+    return preset(name, **overrides)
+
+
+def preset_values(name: str) -> Dict[str, Any]:
+    """ROS values of the preset-derived parameters for preset ``name``."""
+    cfg = preset(name)
+    return {p.name: p.default_from(cfg) for p in PARAMS if p.preset_derived}
+
+
+def usage() -> str:
+    """Parameter list for --help, generated from the table."""
+    base = preset("indoor")
+    lines = []
+    for p in PARAMS:
+        default = p.default_from(base)
+        extra = f" [{'|'.join(p.choices)}]" if p.choices else (
+            f" [{p.range[0]:g}, {p.range[1]:g}]" if p.range else "")
+        lines.append(f"  {p.name} ({p.kind.__name__}, default {default!r}){extra}\n      {p.description}")
+    return "\n".join(lines)

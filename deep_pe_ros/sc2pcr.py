@@ -1,0 +1,152 @@
+"""SC2-PCR candidate generation: one pose per seed from second-order spatial compatibility.
+
+Follows the reference code (ZhiChen902/SC2-PCR) as restated in ``design/algorithms.md`` §3–§5: seeds
+are ranked by the leading eigenvector of the first-order soft compatibility, picked by NMS in source
+space, grown by second-order compatibility computed **only for the seed rows** (an S×N GEMM, never
+N×N×N), and solved with spectrally weighted Kabsch, all seeds in one batch.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from .geometry import weighted_kabsch
+from .structures import Candidates
+
+
+def resolve_device(device: str = "auto"):
+    """``auto`` → CUDA when torch sees a GPU, else CPU."""
+    import torch
+
+    if device == "auto":
+        return torch.device("cuda" if torch.cuda.is_available() else "cpu")
+    if device == "cuda" and not torch.cuda.is_available():
+        raise RuntimeError("device: cuda requested but torch sees no CUDA device")
+    return torch.device(device)
+
+
+def _pdist(X):
+    """N×N Euclidean distances of centred points (centring keeps float32 precision on LiDAR scales)."""
+    import torch
+
+    X = X - X.mean(dim=0, keepdim=True)
+    return torch.cdist(X, X)
+
+
+def _power_iteration(M, n_pow: int):
+    """Leading eigenvector of non-negative M (…×n×n), batched, early stop when iterates agree."""
+    import torch
+
+    x = torch.ones(M.shape[:-1] + (1,), dtype=M.dtype, device=M.device)
+    for _ in range(n_pow):
+        y = M @ x
+        y = y / (torch.linalg.vector_norm(y, dim=-2, keepdim=True) + 1e-6)
+        done = torch.allclose(y, x)
+        x = y
+        if done:
+            break
+    return x[..., 0]
+
+
+def generate(P: np.ndarray, Q: np.ndarray, d_thr: float, nms_radius: float, seed_ratio: float = 0.2,
+             k1: int = 30, k2: int = 20, n_pow: int = 10, device: str = "auto") -> Candidates:
+    """All S = ⌊seed_ratio·N⌋ candidate poses (source → target) for correspondences P[i] ↔ Q[i]."""
+    import torch
+
+    N = len(P)
+    if N < 3:
+        return Candidates.empty()
+    dev = resolve_device(device)
+    S = max(1, int(np.floor(seed_ratio * N)))
+    if k1 > N:
+        k1 = k2 = min(4, N)
+    k2 = min(k2, k1)
+    with torch.no_grad():
+        Pt = torch.as_tensor(np.asarray(P, dtype=np.float32), device=dev)
+        Qt = torch.as_tensor(np.asarray(Q, dtype=np.float32), device=dev)
+        DP = _pdist(Pt)
+        C = _pdist(Qt).sub_(DP).abs_()               # |D_P − D_Q|: length consistency, pose-free
+        # Seed scores: leading eigenvector of the first-order soft compatibility (diagonal kept = 1).
+        M = torch.square(C).mul_(-1.0 / (d_thr * d_thr)).add_(1.0).clamp_(min=0.0)
+        x = _power_iteration(M, n_pow)
+        del M
+        # NMS in source space: a seed is a local maximum of x within nms_radius.
+        neigh_max = torch.where(DP < nms_radius, x[None, :], torch.zeros((), device=dev)).amax(dim=1)
+        del DP
+        masked = x * (x >= neigh_max)
+        xs, ms = x.cpu().numpy(), masked.cpu().numpy()
+        order = np.lexsort((np.arange(N), -xs, -ms))  # stable: local maxima, then raw score, then index
+        seeds = order[:S].astype(np.int64)
+        sd = torch.as_tensor(seeds, device=dev)
+
+        Ht = (C < 0.5 * d_thr).float()
+        SC2 = Ht[sd] @ Ht                             # S×N counts of common tight neighbours
+        del Ht
+        SC2.mul_(C[sd] < d_thr)                       # zero unless seed and j are compatible
+        SC2[torch.arange(S, device=dev), sd] = float("inf")   # the seed anchors its own set
+        K1 = torch.topk(SC2, k1, dim=1, sorted=True).indices
+        del SC2
+
+        # Stage 2: inside each k1 set, rank members by the anchor's row of the local second-order matrix.
+        C1 = C[K1[:, :, None], K1[:, None, :]]        # S×k1×k1
+        h = (C1 < d_thr).float()
+        g = torch.einsum("sa,sab->sb", h[:, 0, :], h)
+        g[:, 0] = float("inf")
+        # Stable descending order on CPU: torch's sort is not stable everywhere.
+        sel_np = np.argsort(-g.cpu().numpy(), axis=1, kind="stable")[:, :k2]
+        sel = torch.as_tensor(sel_np, device=dev)
+        K2 = torch.gather(K1, 1, sel)
+        C2 = torch.gather(torch.gather(C1, 1, sel[:, :, None].expand(-1, -1, k1)), 2,
+                          sel[:, None, :].expand(-1, k2, -1))
+        m = (1.0 - C2 * C2 / (d_thr * d_thr)).clamp_(min=0.0)
+        m.diagonal(dim1=1, dim2=2).zero_()
+        w = _power_iteration(m, n_pow)
+        w = w / (w.sum(dim=1, keepdim=True) + 1e-6)
+        K2n = K2.cpu().numpy()
+        wn = w.cpu().numpy()
+    P = np.asarray(P)
+    Q = np.asarray(Q)
+    R, t = weighted_kabsch(P[K2n], Q[K2n], wn)
+    return Candidates(R=R, t=t, seeds=seeds)
+
+
+def residuals_sq(R: np.ndarray, t: np.ndarray, P: np.ndarray, Q: np.ndarray) -> np.ndarray:
+    """Squared residuals ‖R p + t − q‖² of every correspondence under every pose, S×N, by GEMMs.
+
+    Expands the square so no S×N×3 tensor is formed (design note §8.6); data are centred first so the
+    cancellation stays far below the thresholds.
+    """
+    P = np.asarray(P, dtype=np.float64)
+    Q = np.asarray(Q, dtype=np.float64)
+    cp, cq = P.mean(0), Q.mean(0)
+    Pc, Qc = P - cp, Q - cq
+    R = np.asarray(R, dtype=np.float64).reshape(-1, 3, 3)
+    t = np.asarray(t, dtype=np.float64).reshape(-1, 3)
+    tc = t + np.einsum("sij,j->si", R, cp) - cq      # pose in the centred coordinates
+    W = np.einsum("ni,nj->nij", Qc, Pc).reshape(len(P), 9).astype(np.float32)
+    out = -2.0 * (R.reshape(-1, 9).astype(np.float32) @ W.T)
+    out += (2.0 * np.einsum("sij,si->sj", R, tc)).astype(np.float32) @ Pc.T.astype(np.float32)
+    out -= (2.0 * tc).astype(np.float32) @ Qc.T.astype(np.float32)
+    out += (np.einsum("ij,ij->i", Pc, Pc) + np.einsum("ij,ij->i", Qc, Qc)).astype(np.float32)[None, :]
+    out += np.einsum("si,si->s", tc, tc).astype(np.float32)[:, None]
+    np.maximum(out, 0.0, out=out)
+    return out
+
+
+def refine(T: np.ndarray, P: np.ndarray, Q: np.ndarray, threshold: float, iters: int = 20) -> np.ndarray:
+    """IRLS on the putative correspondences with Cauchy-like weights (reference ``post_refinement``)."""
+    T = np.asarray(T, dtype=np.float64).copy()
+    P64 = np.asarray(P, dtype=np.float64)
+    Q64 = np.asarray(Q, dtype=np.float64)
+    prev = 0
+    for _ in range(iters):
+        r = np.linalg.norm(P64 @ T[:3, :3].T + T[:3, 3] - Q64, axis=1)
+        inl = r < threshold
+        cnt = int(inl.sum())
+        if abs(cnt - prev) < 1 or cnt < 3:
+            break
+        prev = cnt
+        w = 1.0 / (1.0 + (r[inl] / threshold) ** 2)
+        R, t = weighted_kabsch(P64[inl], Q64[inl], w)
+        T[:3, :3], T[:3, 3] = R, t
+    return T

@@ -1,0 +1,126 @@
+"""Typed data passed between the pipeline stages (clouds → features → matching → SC2-PCR → evaluators)."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from typing import Dict, Optional
+
+import numpy as np
+
+
+@dataclass
+class Cloud:
+    """Points in their sensor frame. ``viewpoint`` is the sensor origin in that frame (for normals)."""
+
+    points: np.ndarray
+    frame: str = ""
+    viewpoint: Optional[np.ndarray] = None
+    sensor: Optional[dict] = None
+
+    def __len__(self) -> int:
+        return int(self.points.shape[0])
+
+
+@dataclass
+class Features:
+    """Down-sampled keypoints of one cloud with oriented normals and unit-norm FPFH descriptors."""
+
+    xyz: np.ndarray       # (M, 3) float32
+    normals: np.ndarray   # (M, 3) float32
+    fpfh: np.ndarray      # (M, 33) float32, rows of unit length
+    voxel_size: float = 0.0
+
+    def __len__(self) -> int:
+        return int(self.xyz.shape[0])
+
+
+@dataclass
+class Correspondences:
+    """Putative matches: row i pairs source keypoint ``src_idx[i]`` with target ``tgt_idx[i]``."""
+
+    src_idx: np.ndarray   # (N,) int64 into the source Features
+    tgt_idx: np.ndarray   # (N,) int64 into the target Features
+    P: np.ndarray         # (N, 3) float32 source points
+    Q: np.ndarray         # (N, 3) float32 target points
+    fdist: np.ndarray     # (N,) float32 feature distance
+    knn_idx: Optional[np.ndarray] = None   # (M_src, K_rel) feature-space neighbours (FS-TCD)
+    knn_dist: Optional[np.ndarray] = None  # (M_src, K_rel)
+
+    def __len__(self) -> int:
+        return int(self.P.shape[0])
+
+
+@dataclass
+class Candidates:
+    """Candidate poses (source → target), one per SC2-PCR seed, batched as arrays."""
+
+    R: np.ndarray          # (S, 3, 3) float64
+    t: np.ndarray          # (S, 3) float64
+    seeds: np.ndarray      # (S,) int64 seed row in the correspondences; -1 for external hypotheses
+
+    def __len__(self) -> int:
+        return int(self.R.shape[0])
+
+    @property
+    def T(self) -> np.ndarray:
+        out = np.tile(np.eye(4), (len(self), 1, 1))
+        out[:, :3, :3] = self.R
+        out[:, :3, 3] = self.t
+        return out
+
+    @classmethod
+    def from_transforms(cls, T: np.ndarray, seeds: Optional[np.ndarray] = None) -> "Candidates":
+        T = np.asarray(T, dtype=np.float64).reshape(-1, 4, 4)
+        s = np.full(len(T), -1, dtype=np.int64) if seeds is None else np.asarray(seeds, np.int64)
+        return cls(R=T[:, :3, :3].copy(), t=T[:, :3, 3].copy(), seeds=s)
+
+    @classmethod
+    def empty(cls) -> "Candidates":
+        return cls(R=np.zeros((0, 3, 3)), t=np.zeros((0, 3)), seeds=np.zeros(0, np.int64))
+
+    def subset(self, idx: np.ndarray) -> "Candidates":
+        idx = np.asarray(idx, dtype=np.int64)
+        return Candidates(R=self.R[idx], t=self.t[idx], seeds=self.seeds[idx])
+
+    def concat(self, other: "Candidates") -> "Candidates":
+        return Candidates(R=np.concatenate([self.R, other.R]), t=np.concatenate([self.t, other.t]),
+                          seeds=np.concatenate([self.seeds, other.seeds]))
+
+
+@dataclass
+class Scores:
+    """What an evaluator says of each candidate: higher ``score`` is better; optional confidence in [0, 1]."""
+
+    score: np.ndarray
+    confidence: Optional[np.ndarray] = None
+
+
+@dataclass
+class Result:
+    """The outcome of one registration."""
+
+    transform: np.ndarray                 # (4, 4) source → target, refined winner
+    confidence: Optional[float]           # None for evaluators without a calibrated confidence
+    failed: bool
+    evaluator: str
+    candidates: Candidates                # every SC2-PCR candidate (plus external hypotheses)
+    cc: np.ndarray                        # (S,) correspondence count of each candidate
+    shortlist: np.ndarray                 # indices into candidates that the evaluator scored
+    scores: np.ndarray                    # (len(shortlist),) evaluator scores
+    confidences: Optional[np.ndarray]     # (len(shortlist),) or None
+    best: int                             # index into candidates of the chosen one (-1 if none)
+    num_correspondences: int
+    timings_ms: Dict[str, float] = field(default_factory=dict)
+    reason: str = ""                      # why failed, when it did
+    inlier_fraction: float = 0.0          # share of correspondences within τ under ``transform``
+
+    def candidate_score(self, index: int) -> Optional[float]:
+        """Score of candidate ``index`` if it was on the shortlist."""
+        hit = np.nonzero(self.shortlist == index)[0]
+        return float(self.scores[hit[0]]) if len(hit) else None
+
+    def candidate_confidence(self, index: int) -> Optional[float]:
+        hit = np.nonzero(self.shortlist == index)[0]
+        if not len(hit) or self.confidences is None:
+            return None
+        return float(self.confidences[hit[0]])

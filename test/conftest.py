@@ -1,0 +1,27 @@
+"""Shared fixtures: the real pair from ../shared (skipped with a reason when absent)."""
+
+from __future__ import annotations
+
+import os
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+REPO = Path(__file__).resolve().parents[1]
+REAL_PAIR = Path(os.environ.get("DEEP_PE_REAL_PAIR", REPO.parent / "shared" / "data" / "real" / "3dmatch_demo.npz"))
+
+
+@pytest.fixture(scope="session")
+def real_pair():
+    if not REAL_PAIR.exists():
+        pytest.skip(f"real pair not found at {REAL_PAIR} (shared/data/real is absent on this machine)")
+    with np.load(REAL_PAIR) as z:
+        return {"src": z["src"].astype(np.float32), "tgt": z["tgt"].astype(np.float32), "T": z["T"]}
+
+
+@pytest.fixture(scope="session")
+def real_pair_path():
+    if not REAL_PAIR.exists():
+        pytest.skip(f"real pair not found at {REAL_PAIR} (shared/data/real is absent on this machine)")
+    return REAL_PAIR

@@ -1,0 +1,78 @@
+import numpy as np
+import pytest
+
+from deep_pe_ros.clouds import CloudError
+from deep_pe_ros.config import ConfigError, preset
+from deep_pe_ros.metrics import pose_errors
+from deep_pe_ros.pipeline import Pipeline, prepare, select, shortlist
+from deep_pe_ros.evaluators import get_evaluator
+from deep_pe_ros.structures import Cloud
+
+
+def test_real_pair_registers_with_cc(real_pair):
+    res = Pipeline(preset("indoor", evaluator="cc")).register(Cloud(real_pair["src"]), Cloud(real_pair["tgt"]))
+    rre, rte = pose_errors(res.transform, real_pair["T"])
+    assert rre < 15 and rte < 0.3
+    assert not res.failed and res.confidence is None
+    assert len(res.candidates) == res.num_correspondences // 5
+    assert set(res.timings_ms) >= {"features", "matching", "sc2pcr", "evaluation", "refine", "total"}
+
+
+def test_every_evaluator_shares_the_candidates(real_pair):
+    cfg = preset("indoor")
+    prep = prepare(real_pair["src"], real_pair["tgt"], cfg, need_knn=True)
+    for name in ("cc", "mae", "mse", "fs_tcd"):
+        res = select(prep, get_evaluator(name, cfg), cfg)
+        assert res.candidates is prep.candidates
+        rre, rte = pose_errors(res.transform, real_pair["T"])
+        assert rre < 15 and rte < 0.3, name
+
+
+def test_delta_shortlist():
+    cfg = preset("indoor", delta=0.4)
+    cc = np.array([5, 9, 1, 9, 3, 0, 7, 2, 8, 4], float)
+    sl = shortlist(cc, cfg)
+    assert list(sl) == [1, 3, 8, 6]                  # ⌈0.4·10⌉ = 4, ties keep the earlier
+    assert list(shortlist(np.append(cc, 0.0), cfg, num_hypotheses=1))[-1] == 10
+
+
+def test_hypothesis_is_scored(real_pair):
+    pipe = Pipeline(preset("indoor", evaluator="cc"))
+    score_true, _, res = pipe.verify(real_pair["src"], real_pair["tgt"], real_pair["T"])
+    bad = real_pair["T"].copy()
+    bad[:3, 3] += 1.0
+    score_bad, _, _ = pipe.verify(real_pair["src"], real_pair["tgt"], bad)
+    assert score_true > score_bad
+    assert score_true >= 0.8 * res.scores.max()
+
+
+def test_bad_inputs_raise_clear_errors():
+    pipe = Pipeline(preset("indoor", evaluator="cc"))
+    with pytest.raises(CloudError, match="no finite points"):
+        pipe.register(np.full((10, 3), np.nan), np.zeros((10, 3)))
+    flat = np.zeros((100, 3))
+    flat[:, 0] = np.linspace(0, 1, 100)
+    with pytest.raises(CloudError, match="degenerate"):
+        pipe.register(flat, flat)
+
+
+def test_no_overlap_pair_fails_cleanly():
+    rng = np.random.default_rng(0)
+    a = rng.uniform(0, 1, (3000, 3))
+    b = rng.uniform(0, 1, (3000, 3)) * [1, 1, 0.01]
+    res = Pipeline(preset("indoor", evaluator="cc", min_inliers=200)).register(a, b)
+    assert res.failed and res.reason
+
+
+def test_config_validation_and_scaling():
+    with pytest.raises(ConfigError, match="delta"):
+        preset("indoor", delta=0.0)
+    with pytest.raises(ConfigError, match="evaluator"):
+        preset("indoor", evaluator="magic")
+    with pytest.raises(ConfigError, match="not a parameter"):
+        preset("indoor", nonsense=1)
+    small = preset("indoor", voxel_size=0.002)
+    assert small.d_thr == pytest.approx(0.004) and small.t == pytest.approx(0.004)
+    assert preset("outdoor").inlier_threshold == pytest.approx(0.6)
+    assert preset("outdoor").refine_threshold == pytest.approx(1.2)
+    assert preset("indoor", inlier_threshold_m=0.07).inlier_threshold == pytest.approx(0.07)
