@@ -89,8 +89,10 @@ def _largest_star(X: np.ndarray, Y: np.ndarray, sigma: float, chunk: int = 4096)
     n = len(X)
     if n == 0:
         return 0
-    Xt = torch.as_tensor(X - X.mean(0), dtype=torch.float32)
-    Yt = torch.as_tensor(Y - Y.mean(0), dtype=torch.float32)
+    Xt = torch.as_tensor(X, dtype=torch.float32)
+    Yt = torch.as_tensor(Y, dtype=torch.float32)
+    Xt = Xt - Xt.mean(0)
+    Yt = Yt - Yt.mean(0)
     best = 0
     for s in range(0, n, chunk):
         d = (torch.cdist(Xt[s:s + chunk], Xt) - torch.cdist(Yt[s:s + chunk], Yt)).abs_()
@@ -104,33 +106,42 @@ class FSTCD(Evaluator):
     As in the reference, only the top ``fs_tcd_shortlist`` candidates by CC are scored, each after one
     IRLS step; the rest score −1 so the interface still returns one value per candidate. The refined
     poses are exposed in ``refined`` so the pipeline can start the final refinement from them.
+    Deviation (design note §9.8 leaves the choice open): the verification runs on the source keypoints
+    of the capped correspondence set, not on every keypoint, which keeps it ~4× cheaper.
     """
 
     name = "fs_tcd"
 
     def score(self, candidates, ctx):
+        import torch
+
         cfg = ctx.config
         tau = cfg.inlier_threshold
         corr = ctx.corr
         if corr.knn_idx is None:
             raise RuntimeError("fs_tcd needs the feature-neighbour table (match with k_rel > 0)")
-        res = ctx.residuals(candidates)
-        cc = correspondence_count(res, tau)
+        cc = correspondence_count(ctx.residuals(candidates), tau)
         order = np.argsort(-cc, kind="stable")[:cfg.fs_tcd_shortlist]
-        X = ctx.source.xyz.astype(np.float64)
-        Yk = ctx.target.xyz[corr.knn_idx].astype(np.float64)            # M×K×3
-        out = np.full(len(candidates), -1.0)
         self.refined = candidates.T.copy()
         for i in order:
-            T = refine(self.refined[i], corr.P, corr.Q, cfg.refine_threshold, iters=1)
-            self.refined[i] = T
-            Xw = X @ T[:3, :3].T + T[:3, 3]
-            e = np.linalg.norm(Xw[:, None, :] - Yk, axis=2)                # M×K
-            verified = e.min(axis=1) <= tau
-            pick = np.argmin(corr.knn_dist + 2.0 * (e > 1.5 * tau), axis=1)
-            V = np.nonzero(verified)[0]
-            Y = Yk[V, pick[V]]
-            out[i] = _largest_star(X[V], Y, cfg.fs_tcd_sigma)
+            self.refined[i] = refine(self.refined[i], corr.P, corr.Q, cfg.refine_threshold, iters=1)
+        X = torch.as_tensor(corr.P, dtype=torch.float32)                               # N×3
+        Yk = torch.as_tensor(ctx.target.xyz[corr.knn_idx[corr.src_idx]], dtype=torch.float32)  # N×K×3
+        fd = torch.as_tensor(corr.knn_dist[corr.src_idx], dtype=torch.float32)       # N×K
+        out = np.full(len(candidates), -1.0)
+        chunk = 8
+        with torch.no_grad():
+            for s in range(0, len(order), chunk):
+                idx = order[s:s + chunk]
+                T = torch.as_tensor(self.refined[idx], dtype=torch.float32)
+                Xw = X[None] @ T[:, :3, :3].transpose(1, 2) + T[:, None, :3, 3]          # B×N×3
+                e = torch.linalg.vector_norm(Xw[:, :, None, :] - Yk[None], dim=3)      # B×N×K
+                verified = e.amin(dim=2) <= tau
+                pick = torch.argmin(fd[None] + 2.0 * (e > 1.5 * tau), dim=2)          # B×N
+                for b, i in enumerate(idx):
+                    V = torch.nonzero(verified[b]).flatten()
+                    Y = Yk[V, pick[b, V]]
+                    out[i] = _largest_star(X[V], Y, cfg.fs_tcd_sigma)
         return Scores(out)
 
 

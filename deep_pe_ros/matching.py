@@ -7,23 +7,24 @@ import numpy as np
 from .structures import Correspondences, Features
 
 
-def _knn(A: np.ndarray, B: np.ndarray, k: int, chunk: int = 2048):
+def _knn(A: np.ndarray, B: np.ndarray, k: int, chunk: int = 4096):
     """k smallest feature distances sqrt(2 − 2⟨a, b⟩) from each row of A to B (unit rows), blocked GEMM."""
+    import torch
+
     k = min(k, len(B))
     idx = np.empty((len(A), k), dtype=np.int64)
     dist = np.empty((len(A), k), dtype=np.float32)
-    Bt = np.ascontiguousarray(B.T)
-    for s in range(0, len(A), chunk):
-        sim = A[s:s + chunk] @ Bt
-        if k == 1:
-            nn = np.argmax(sim, axis=1)[:, None]
-        else:
-            part = np.argpartition(-sim, k - 1, axis=1)[:, :k]
-            order = np.argsort(-np.take_along_axis(sim, part, 1), axis=1, kind="stable")
-            nn = np.take_along_axis(part, order, 1)
-        best = np.take_along_axis(sim, nn, 1)
-        idx[s:s + chunk] = nn
-        dist[s:s + chunk] = np.sqrt(np.maximum(2.0 - 2.0 * best, 0.0) + 1e-6)
+    At = torch.as_tensor(np.asarray(A, dtype=np.float32))
+    Bt = torch.as_tensor(np.asarray(B, dtype=np.float32)).T.contiguous()
+    with torch.no_grad():
+        for s in range(0, len(A), chunk):
+            sim = At[s:s + chunk] @ Bt
+            if k == 1:
+                best, nn = sim.max(dim=1, keepdim=True)
+            else:
+                best, nn = torch.topk(sim, k, dim=1, sorted=True)
+            idx[s:s + chunk] = nn.numpy()
+            dist[s:s + chunk] = torch.sqrt(torch.clamp(2.0 - 2.0 * best, min=0.0) + 1e-6).numpy()
     return idx, dist
 
 

@@ -3,8 +3,8 @@
     ros2 launch deep_pe_ros register.launch.py config:=outdoor source:=/velodyne_points target:=/map_cloud
     ros2 launch deep_pe_ros register.launch.py params_file:=/path/to/my.yaml
 
-Needs a real ROS 2 install (launch, launch_ros); the params files are installed to
-share/deep_pe_ros/config by setup.py.
+Needs a real ROS 2 install (launch, launch_ros); setup.py installs the params files next to this
+file, in share/deep_pe_ros/launch_configs.
 """
 
 from launch import LaunchDescription
@@ -16,7 +16,7 @@ from launch_ros.substitutions import FindPackageShare
 
 def generate_launch_description():
     default_params = PathJoinSubstitution(
-        [FindPackageShare("deep_pe_ros"), "config", [LaunchConfiguration("config"), ".yaml"]])
+        [FindPackageShare("deep_pe_ros"), "launch_configs", [LaunchConfiguration("config"), ".yaml"]])
     return LaunchDescription([
         DeclareLaunchArgument("config", default_value="indoor",
                               description="Preset params file to load: indoor or outdoor"),

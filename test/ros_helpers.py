@@ -3,7 +3,8 @@
 The PyPI ROS wheels need no sourced setup file: ``ros_wheels_bootstrapper`` (a .pth file in the venv)
 re-executes every Python start with LD_LIBRARY_PATH pointing at the wheels' bundled libraries, and
 rmw_fastrtps_cpp is the default RMW. What tests must set themselves is isolation: a ROS_DOMAIN_ID
-per test run and localhost-only discovery, so parallel runs and other machines never cross-talk.
+per test run, localhost-only discovery and the shared-memory transport, so parallel runs and other
+machines never cross-talk.
 """
 
 from __future__ import annotations
@@ -42,6 +43,9 @@ def setup_ros_env(env: Optional[Dict[str, str]] = None) -> Dict[str, str]:
     env = os.environ if env is None else env
     env["ROS_DOMAIN_ID"] = str(domain_id())
     env["ROS_AUTOMATIC_DISCOVERY_RANGE"] = "LOCALHOST"
+    # Shared memory only: no packet leaves the host, and large best-effort clouds are not lost in
+    # 212 kB loopback socket buffers (UDP loses most back-to-back 200 kB messages here).
+    env.setdefault("FASTDDS_BUILTIN_TRANSPORTS", "SHM")
     env.setdefault("RMW_IMPLEMENTATION", "rmw_fastrtps_cpp")
     env["RCUTILS_COLORIZED_OUTPUT"] = "0"
     env["PYTHONUNBUFFERED"] = "1"
@@ -188,6 +192,7 @@ class Client:
 
     def publish_pair(self, src_msg, tgt_msg) -> None:
         self.pub_tgt.publish(tgt_msg)
+        time.sleep(0.01)
         self.pub_src.publish(src_msg)
 
     def n_results(self) -> int:

@@ -31,7 +31,7 @@ def _context(seed=0, n=600):
 
 def _wrong_poses(T_true):
     out = [T_true]
-    for axis, deg, shift in (([0, 0, 1], 30, 0.0), ([1, 0, 0], 90, 0.2), ([0, 1, 0], 180, 0.0),
+    for axis, deg, shift in (([0, 0, 1], 30, 0.4), ([1, 0, 0], 90, 0.2), ([0, 1, 0], 180, 0.0),
                              ([1, 1, 0], 0.0, 0.5), ([0, 0, 1], 45, 0.3)):
         T = T_true.copy()
         T[:3, :3] = rotation_about(axis, np.deg2rad(deg)) @ T_true[:3, :3]

@@ -22,7 +22,7 @@ from deep_pe_ros.geometry import invert, random_rotation, rre_deg, rte_m, transf
 from deep_pe_ros.ros import params as P
 from deep_pe_ros.ros.node import Entry, KeyedThrottle, Pairer, confidence_of
 
-LAMBDA = 0.05
+LAMBDA = 0.065   # between the cc proxy of a good real pair (0.08-0.10) and of zero overlap (0.045)
 LAUNCH = rh.REPO / "launch_configs"
 
 
@@ -74,8 +74,11 @@ def test_latest_target_pairs_every_source_and_holds_one_early_source():
 def test_confidence_definition():
     assert confidence_of(SimpleNamespace(confidence=0.8)) == pytest.approx(0.8)
     assert confidence_of(SimpleNamespace(confidence=1.7)) == 1.0
-    proxy = SimpleNamespace(confidence=None, best=1, cc=np.array([3, 40]), num_correspondences=200)
-    assert confidence_of(proxy) == pytest.approx(0.2)
+    proxy = SimpleNamespace(confidence=None, best=1, cc=np.array([3, 40]), num_correspondences=200,
+                            inlier_fraction=0.25)
+    assert confidence_of(proxy) == pytest.approx(0.25)         # the refined pose's inlier fraction
+    del proxy.inlier_fraction
+    assert confidence_of(proxy) == pytest.approx(0.2)          # else the winner's CC over all matches
     none = SimpleNamespace(confidence=None, best=-1, cc=np.zeros(0), num_correspondences=0)
     assert confidence_of(none) == 0.0
 

@@ -3,9 +3,9 @@ import pytest
 
 from deep_pe_ros.clouds import CloudError
 from deep_pe_ros.config import ConfigError, preset
+from deep_pe_ros.evaluators import get_evaluator
 from deep_pe_ros.metrics import pose_errors
 from deep_pe_ros.pipeline import Pipeline, prepare, select, shortlist
-from deep_pe_ros.evaluators import get_evaluator
 from deep_pe_ros.structures import Cloud
 
 

@@ -84,8 +84,8 @@ class IndoorParams:
     turns: float = 1.5               # loops walked per room
     fragment_voxel: float = 0.02     # pre-downsampling of the fused fragment
     max_points: int = 40000
-    pose_jitter_deg: float = 0.15    # per-view pose error of the fusion (rotation, deg)
-    pose_jitter_m: float = 0.004     # ... (translation, m)
+    pose_jitter_deg: float = 0.4     # per-view pose error of the fusion (rotation, deg)
+    pose_jitter_m: float = 0.01      # ... (translation, m)
     clutter: float = 1.0
     pairs_per_scene: int = 6
 

@@ -738,7 +738,7 @@ def tree(mb, rng):
     cz = trunk_h + cr * rng.uniform(0.6, 0.9)
     mb.ellipsoid([0, 0, cz], [cr, cr * rng.uniform(0.85, 1.15), cr * rng.uniform(0.8, 1.3)],
                  n_lat=8, n_lon=14, bump=0.22, rng=rng)
-    for _ in range(int(rng.integers(0, 3))):
+    for _ in range(int(rng.integers(1, 4))):
         a = rng.uniform(0, 2 * np.pi)
         mb.ellipsoid([cr * 0.6 * np.cos(a), cr * 0.6 * np.sin(a), cz + rng.uniform(-0.5, 0.8)],
                      [cr * 0.6] * 3, n_lat=6, n_lon=10, bump=0.25, rng=rng)
@@ -764,42 +764,124 @@ def sign_post(mb, rng, facing):
         mb.cylinder(R @ [0.03, 0, h - 0.3], 0.3, 0.03, R @ rot_y(np.pi / 2), seg=16)
 
 
+def _reveal(mb: MeshBuilder, x0: float, x1: float, z0: float, z1: float, depth: float) -> None:
+    """The four side faces of a rectangular recess of ``depth`` behind the facade plane y = 0."""
+    y = -depth
+    mb.quad([[x0, 0, z0], [x1, 0, z0], [x1, y, z0], [x0, y, z0]])
+    mb.quad([[x0, 0, z1], [x0, y, z1], [x1, y, z1], [x1, 0, z1]])
+    mb.quad([[x0, 0, z0], [x0, y, z0], [x0, y, z1], [x0, 0, z1]])
+    mb.quad([[x1, 0, z0], [x1, 0, z1], [x1, y, z1], [x1, y, z0]])
+
+
 def building(mb, rng, w, depth, height):
-    """Box building whose front (+y local) facade carries window frames, sills, balconies, a door."""
-    mb.box([0, -depth / 2, height / 2 - 0.5], [w, depth, height + 1.0])
-    if rng.random() < 0.5:  # roof parapet / cornice
-        mb.box([0, 0.15, height - 0.15], [w + 0.2, 0.3, 0.3])
+    """A building whose front facade (plane y = 0, facing +y) has real relief at the 0.3 m voxel scale.
+
+    Windows are holes in the facade plane with reveals back to the recessed body, so a LiDAR sees
+    recesses, not a flat wall; pilasters, balconies with railings, bay windows, shop fronts and entrance
+    steps add the irregular structure that makes FPFH work on real streets.
+    """
+    recess = rng.uniform(0.2, 0.5)
+    mb.box([0, -(depth + recess) / 2, height / 2 - 0.5], [w, depth - recess, height + 1.0])
     floor_h = rng.uniform(2.8, 3.6)
-    n_floors = max(1, int((height - 1.0) / floor_h))
-    win_w, win_h = rng.uniform(0.8, 1.6), rng.uniform(1.0, 1.6)
-    pitch = rng.uniform(win_w + 0.6, win_w + 2.5)
+    n_floors = max(1, int((height - 0.5) / floor_h))
+    win_w, win_h = rng.uniform(0.9, 1.8), rng.uniform(1.2, 1.8)
+    pitch = rng.uniform(win_w + 0.7, win_w + 2.5)
     n_cols = max(1, int((w - 1.0) / pitch))
     x0 = -(n_cols - 1) * pitch / 2
-    style = rng.integers(3)
-    for f in range(1 if rng.random() < 0.5 else 0, n_floors):
+    holes = []
+    shop = rng.random() < 0.45
+    for f in range(n_floors):
+        if f == 0 and shop:
+            continue
         z = f * floor_h + rng.uniform(0.8, 1.0)
-        if rng.random() < 0.25 and f > 0:  # balcony slab with railing
-            mb.box([0, 0.6, z - 0.15], [w * rng.uniform(0.3, 0.9), 1.2, 0.15])
-            mb.box([0, 1.2, z + 0.35], [w * 0.3, 0.05, 0.9])
         for c in range(n_cols):
+            if rng.random() < 0.08:  # a blind window
+                continue
             x = x0 + c * pitch
-            if style == 0:  # frame around a recessed window: four bars
-                mb.box([x, 0.06, z + win_h], [win_w + 0.2, 0.12, 0.12])
-                mb.box([x, 0.06, z], [win_w + 0.2, 0.2, 0.1])
-                for s in (-1, 1):
-                    mb.box([x + s * win_w / 2, 0.05, z + win_h / 2], [0.1, 0.1, win_h])
-            elif style == 1:  # sills only
-                mb.box([x, 0.08, z], [win_w + 0.15, 0.16, 0.08])
-            else:  # shutters
-                for s in (-1, 1):
-                    mb.box([x + s * (win_w / 2 + 0.25), 0.04, z + win_h / 2], [0.45, 0.06, win_h])
-    if rng.random() < 0.8:  # door with canopy
-        dx = rng.uniform(-w / 3, w / 3)
-        mb.box([dx, 0.05, 1.1], [1.2, 0.1, 2.2])
+            holes.append((x - win_w / 2, x + win_w / 2, z, min(z + win_h, height - 0.3)))
+    if shop:  # big shop windows on the ground floor, deeper
+        n_shop = int(rng.integers(1, 4))
+        sw = (w - 1.0) / n_shop
+        for k in range(n_shop):
+            xa = -w / 2 + 0.5 + k * sw + 0.3
+            holes.append((xa, xa + sw - 0.6, rng.uniform(0.0, 0.6), rng.uniform(2.4, 3.0)))
+    door_x = rng.uniform(-w / 3, w / 3)
+    if not shop:
+        holes.append((door_x - 0.6, door_x + 0.6, 0.0, 2.3))
+    mb.wall([-w / 2, 0.0], [w / 2, 0.0], -1.0, height, [(h[0] + w / 2, h[1] + w / 2, h[2] + 1.0, h[3] + 1.0)
+                                                    for h in holes])
+    for h in holes:
+        _reveal(mb, h[0], h[1], h[2], h[3], recess + (0.6 if shop and h[2] < 1.0 else 0.0))
+        if shop and h[2] < 1.0:  # shop interior back wall
+            mb.quad([[h[0], -recess - 0.6, h[2]], [h[1], -recess - 0.6, h[2]], [h[1], -recess - 0.6, h[3]],
+                     [h[0], -recess - 0.6, h[3]]])
+    for sx in (-1, 1):  # facade ends and top between facade and body
+        mb.quad([[sx * w / 2, 0, -1], [sx * w / 2, -recess, -1], [sx * w / 2, -recess, height],
+                 [sx * w / 2, 0, height]])
+    mb.quad([[-w / 2, 0, height], [-w / 2, -recess, height], [w / 2, -recess, height], [w / 2, 0, height]])
+    if rng.random() < 0.5:  # cornice
+        mb.box([0, 0.2, height - 0.2], [w + 0.3, 0.4, 0.4])
+    if rng.random() < 0.5:  # pilasters between window columns
+        pd = rng.uniform(0.2, 0.45)
+        for c in range(n_cols + 1):
+            mb.box([x0 + (c - 0.5) * pitch, pd / 2, height / 2 - 0.5], [rng.uniform(0.3, 0.6), pd, height + 1.0])
+    for f in range(1, n_floors):
+        if rng.random() < 0.3:  # balcony: slab + railing
+            bw, bd = rng.uniform(2.0, min(6.0, w - 1.0)), rng.uniform(0.9, 1.6)
+            bx = rng.uniform(-w / 2 + bw / 2, w / 2 - bw / 2)
+            z = f * floor_h
+            mb.box([bx, bd / 2, z], [bw, bd, 0.18])
+            mb.box([bx, bd, z + 0.55], [bw, 0.05, 1.0])
+            for sx in (-1, 1):
+                mb.box([bx + sx * bw / 2, bd / 2, z + 0.55], [0.05, bd, 1.0])
+    if n_floors > 1 and rng.random() < 0.3:  # bay window spanning the upper floors
+        bw, bd = rng.uniform(2.0, 3.5), rng.uniform(0.6, 1.0)
+        bx = rng.uniform(-w / 2 + bw, w / 2 - bw) if w > 2 * bw else 0.0
+        mb.box([bx, bd / 2, floor_h + (n_floors - 1) * floor_h / 2], [bw, bd, (n_floors - 1) * floor_h - 0.2])
+    if not shop:  # entrance steps and canopy
+        n = int(rng.integers(1, 4))
+        for k in range(n):
+            top = 0.15 * (n - k)
+            mb.box([door_x, 0.15 * (k + 1), (top - 0.2) / 2], [2.0 + 0.3 * k, 0.3 * (k + 1), top + 0.2])
         if rng.random() < 0.5:
-            mb.box([dx, 0.6, 2.6], [2.0, 1.2, 0.08], rot_x(-0.15))
-    if rng.random() < 0.3:  # shop awning (slanted)
-        mb.box([0, 0.8, 2.8], [w * 0.8, 1.6, 0.06], rot_x(-0.35))
+            mb.box([door_x, 0.6, 2.6], [2.0, 1.2, 0.08], rot_x(-0.15))
+    elif rng.random() < 0.6:  # shop awning (slanted)
+        mb.box([0, 0.9, 2.9], [w * 0.8, 1.8, 0.06], rot_x(-0.35))
+    if rng.random() < 0.3:  # stepped upper volume
+        h2 = rng.uniform(2.5, 6.0)
+        mb.box([rng.uniform(-w / 6, w / 6), -depth / 2 - 1.0, height + h2 / 2], [w * rng.uniform(0.4, 0.8),
+                                                                                   depth - 2.0, h2])
+
+
+def hedge(mb, rng, length: float) -> None:
+    """A row of overlapping bumpy blobs along local x (bushes, hedges)."""
+    n = max(1, int(length / 1.2))
+    h = rng.uniform(0.6, 1.6)
+    for k in range(n):
+        r = rng.uniform(0.5, 0.9)
+        mb.ellipsoid([-length / 2 + (k + 0.5) * length / n + rng.normal(0, 0.15), rng.normal(0, 0.1), h * 0.45],
+                     [r, r * rng.uniform(0.6, 1.0), h * 0.55], n_lat=5, n_lon=9, bump=0.3, rng=rng)
+
+
+def fence(mb, rng, length: float) -> None:
+    """Posts with rails, or a low wall with pillars."""
+    h = rng.uniform(0.9, 2.0)
+    step = rng.uniform(1.8, 3.0)
+    n = max(1, int(length / step))
+    wall = rng.random() < 0.5
+    for k in range(n + 1):
+        x = -length / 2 + k * length / n
+        if wall:
+            mb.box([x, 0, h / 2 + 0.1], [0.4, 0.4, h + 0.3])
+        else:
+            mb.cylinder([x, 0, -0.1], 0.05, h + 0.1, seg=6)
+    if wall:
+        mb.box([0, 0, h * 0.35], [length, 0.25, h * 0.8])
+    else:
+        for z in (0.3, h - 0.1):
+            mb.box([0, 0, z], [length, 0.05, 0.08])
+        if rng.random() < 0.5:  # mesh panel
+            mb.box([0, 0, h / 2], [length, 0.02, h - 0.3])
 
 
 def make_street(rng: np.random.Generator, length: float = 160.0, clutter_density: float = 1.0) -> Street:
@@ -818,7 +900,8 @@ def make_street(rng: np.random.Generator, length: float = 160.0, clutter_density
     xs = np.arange(-40.0, length + 40.0, 1.0)
     ys = np.arange(-50.0, 50.0 + 1e-9, 1.0)
     X, Y = np.meshgrid(xs, ys, indexing="ij")
-    Z = st.ground_z(X, Y) + rng.normal(0, 0.02, X.shape)
+    off_road = np.abs(Y - st.centre_y(X)) > road_half + 1.0
+    Z = st.ground_z(X, Y) + rng.normal(0, 0.01, X.shape) + off_road * rng.normal(0, 0.05, X.shape)
     mb.heightfield(xs, ys, Z)
     for side in (-1, 1):
         sw = rng.uniform(1.5, 4.0)  # sidewalk width
@@ -840,16 +923,33 @@ def make_street(rng: np.random.Generator, length: float = 160.0, clutter_density
                 building(part, rng, w, rng.uniform(8, 15), rng.uniform(5.0, 20.0))
                 _place(mb, part, p, yaw, z0)
                 counts["building"] = counts.get("building", 0) + 1
-                if setback > 3.0 and rng.random() < 0.5:  # front-yard wall or hedge
-                    q, _ = _frame_at(st, x + w / 2, side * (road_half + sw + 0.4))
-                    hh = rng.uniform(0.6, 1.8)
-                    mb.box([q[0], q[1], float(st.ground_z(*q)) + hh / 2 - 0.1], [w * 0.9, rng.uniform(0.2, 0.8), hh],
-                           rot_z(h))
-                    counts["wall"] = counts.get("wall", 0) + 1
-            elif r < 0.9:  # open lot with a long wall / fence
-                hh = rng.uniform(1.0, 2.5)
-                mb.box([p[0], p[1], z0 + hh / 2 - 0.1], [w, 0.3, hh], rot_z(h))
-                counts["wall"] = counts.get("wall", 0) + 1
+                if setback > 2.5 and rng.random() < 0.7:  # front yard: hedge or fence, bushes
+                    q, _ = _frame_at(st, x + w / 2, side * (road_half + sw + 0.5))
+                    part = MeshBuilder()
+                    if rng.random() < 0.5:
+                        hedge(part, rng, w * rng.uniform(0.5, 0.95))
+                        counts["hedge"] = counts.get("hedge", 0) + 1
+                    else:
+                        fence(part, rng, w * rng.uniform(0.5, 0.95))
+                        counts["fence"] = counts.get("fence", 0) + 1
+                    _place(mb, part, q, h, float(st.ground_z(*q)))
+                    for _ in range(int(rng.integers(0, 4))):
+                        q, _ = _frame_at(st, x + rng.uniform(0, w), side * (road_half + sw + rng.uniform(1.0, setback)))
+                        r = rng.uniform(0.4, 1.2)
+                        mb.ellipsoid([q[0], q[1], float(st.ground_z(*q)) + r * 0.6], [r, r, r * 0.9],
+                                     n_lat=5, n_lon=9, bump=0.3, rng=rng)
+                        counts["bush"] = counts.get("bush", 0) + 1
+            elif r < 0.9:  # open lot behind a fence, with a few bushes
+                part = MeshBuilder()
+                fence(part, rng, w)
+                _place(mb, part, p, h, z0)
+                counts["fence"] = counts.get("fence", 0) + 1
+                for _ in range(int(rng.integers(1, 5))):
+                    q, _ = _frame_at(st, x + rng.uniform(0, w), side * (road_half + sw + setback + rng.uniform(1, 8)))
+                    r = rng.uniform(0.5, 1.5)
+                    mb.ellipsoid([q[0], q[1], float(st.ground_z(*q)) + r * 0.5], [r, r * 1.2, r],
+                                 n_lat=5, n_lon=9, bump=0.3, rng=rng)
+                    counts["bush"] = counts.get("bush", 0) + 1
             x += w + (rng.uniform(0.0, 3.0) if rng.random() < 0.6 else rng.uniform(3.0, 12.0))
         # Poles, trees, parked cars.
         x = -30.0 + rng.uniform(0, 15)

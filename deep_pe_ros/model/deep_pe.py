@@ -182,6 +182,38 @@ class RadiusKNN:
         return rows, cols, d2
 
 
+class KDTreeKNN:
+    """Same answers as :class:`RadiusKNN` from a scipy KD-tree: cheaper to build, slower to query.
+
+    Training builds the neighbour structure every step for only ~10⁴ queries, where building the grid
+    would dominate; inference builds once per pair and queries ~10⁵ times, where the grid wins.
+    """
+
+    def __init__(self, points: Tensor, radius: float, k: int):
+        from scipy.spatial import cKDTree
+
+        self.r, self.k, self.m = float(radius), int(k), len(points)
+        self.tree = cKDTree(points.detach().cpu().numpy().astype(np.float64)) if self.m else None
+
+    def query(self, x: Tensor):
+        dev = x.device
+        if self.m == 0 or len(x) == 0:
+            return (torch.zeros(0, dtype=torch.long, device=dev),) * 2 + (torch.zeros(0, device=dev),)
+        kk = min(self.k, self.m)
+        dist, idx = self.tree.query(x.detach().cpu().numpy().astype(np.float64), k=kk,
+                                    distance_upper_bound=self.r * (1 + 1e-6))
+        dist, idx = dist.reshape(len(x), kk), idx.reshape(len(x), kk)
+        rr, cc = np.nonzero(idx < self.m)
+        keep = dist[rr, cc] ** 2 <= self.r * self.r
+        rr, cc = rr[keep], cc[keep]
+        return (torch.as_tensor(rr, dtype=torch.long, device=dev),
+                torch.as_tensor(idx[rr, cc], dtype=torch.long, device=dev),
+                torch.as_tensor(dist[rr, cc] ** 2, dtype=x.dtype, device=dev))
+
+
+KNN = {"grid": RadiusKNN, "kdtree": KDTreeKNN}
+
+
 @dataclass
 class Side:
     """One direction of the pair: coarse points of cloud A querying fine points of cloud B."""
@@ -191,7 +223,7 @@ class Side:
     cdesc: Tensor         # (Nc, Dc)
     fnorm: Tensor         # (Mf, 3) fine normals of B
     fdesc: Tensor         # (Mf, Df)
-    knn: RadiusKNN        # over B's fine points
+    knn: object           # RadiusKNN or KDTreeKNN over B's fine points
 
 
 @dataclass
@@ -210,8 +242,8 @@ class SideCode:
     Q: Tensor                   # (Nc, H, dh) queries of A's coarse points
     K: Tensor                   # (Mf, H, dh) keys of B's fine points
     values: Tensor              # (H, Mf + Nc + 3, dh): B's values, then A's own features, then geo rows
-    neg_sorted: Tensor          # (Nc, d) −F sorted descending per channel (max over isolated points)
-    neg_order: Tensor           # (Nc, d) the point of each sorted entry
+    neg_sorted: Optional[Tensor]  # (Nc, d) −F sorted descending per channel (inference only)
+    neg_order: Optional[Tensor]   # (Nc, d) the point of each sorted entry
     neg: Tensor                 # (Nc, d) −F
     table: Optional[Tensor]     # (Nc·Mf, H) precomputed logits (inference only)
 
@@ -252,15 +284,15 @@ class DeepPENet(nn.Module):
 
     # ---- once per pair ---------------------------------------------------------------------------
     @staticmethod
-    def geometry(src: TwoLevel, tgt: TwoLevel, t: float, k: int, device="cpu") -> PairGeometry:
-        """Tensors and neighbour grids of a pair; independent of the poses and the parameters."""
+    def geometry(src: TwoLevel, tgt: TwoLevel, t: float, k: int, device="cpu", knn: str = "grid") -> PairGeometry:
+        """Tensors and neighbour structures of a pair; independent of the poses and the parameters."""
         def T(a):
             return torch.as_tensor(np.asarray(a, dtype=np.float32), device=device)
 
         def side(a: TwoLevel, b: TwoLevel) -> Side:
             return Side(cxyz=T(a.coarse_xyz), cnorm=T(a.coarse_normals), cdesc=T(a.coarse_desc),
                         fnorm=T(b.fine_normals), fdesc=T(b.fine_desc),
-                        knn=RadiusKNN(T(b.fine_xyz), t, k))
+                        knn=KNN[knn](T(b.fine_xyz), t, k))
 
         return PairGeometry(s2t=side(src, tgt), t2s=side(tgt, src), t=float(t))
 
@@ -268,17 +300,22 @@ class DeepPENet(nn.Module):
         a = self.arch
         dh = a.d // a.heads
         Fc = self.embed_coarse(s.cdesc)
-        Ff = self.embed_fine(s.fdesc)
         Q = self.wq(Fc).view(-1, a.heads, dh)
-        K = self.wk(Ff).view(-1, a.heads, dh)
-        V = self.wv(Ff) if a.mixer == "paa" else Ff
+        # The fine embedding is linear, so W^K·(W_f x + b_f) is applied as one folded (d × Df) map: the
+        # same function, ~8x fewer multiply-adds on the 2048 fine points (the bulk of a training step).
+        We, be = self.embed_fine.weight, self.embed_fine.bias
+        K = F.linear(s.fdesc, self.wk.weight @ We, self.wk.weight @ be).view(-1, a.heads, dh)
+        V = F.linear(s.fdesc, self.wv.weight @ We, self.wv.weight @ be) if a.mixer == "paa" else \
+            F.linear(s.fdesc, We, be)
         geo = self.geo_point.weight.t() if a.geo else Fc.new_zeros(3, a.d)
         # One value table per head and side: B's values, A's own features, the geo map's three rows.
         values = torch.cat([V, Fc, geo]).view(-1, a.heads, dh).transpose(0, 1).contiguous()
         table = None
         if not torch.is_grad_enabled() and a.mixer == "paa":
             table = torch.einsum("ihc,jhc->ijh", Q, K).reshape(-1, a.heads) / math.sqrt(dh)
-        neg_sorted, neg_order = torch.sort(-Fc, dim=0, descending=True)
+        neg_sorted = neg_order = None
+        if not torch.is_grad_enabled():     # many poses: pre-sort for _isolated_max's shortcut
+            neg_sorted, neg_order = torch.sort(-Fc, dim=0, descending=True)
         return SideCode(Q=Q, K=K, values=values, neg_sorted=neg_sorted, neg_order=neg_order, neg=-Fc,
                         table=table)
 
@@ -354,15 +391,12 @@ class DeepPENet(nn.Module):
             idx_list.append((Mf + Nc + g).repeat(nr))
             w_list.append(stats.reshape(-1, 1).expand(-1, H))
         pos = torch.cat(pos_list)
-        total = int(L.sum())
-        idx = torch.empty(total, dtype=torch.long, device=dev).index_put_((pos,), torch.cat(idx_list))
-        psw = X.new_zeros(H, total).index_put((torch.arange(H, device=dev)[:, None], pos[None, :]),
-                                             torch.cat(w_list).t())
-        pose = ne // Nc
-        out = [G[:, h * dh:(h + 1) * dh].index_reduce(
-                   0, pose, F.embedding_bag(idx, code.values[h], offsets, mode="sum", per_sample_weights=psw[h]),
-                   "amax", include_self=True) for h in range(H)]
-        return torch.cat(out, 1)
+        inv = torch.empty_like(pos).index_put_((pos,), torch.arange(len(pos), device=dev))  # slot → source
+        idx = _take(torch.cat(idx_list), inv)
+        psw = torch.cat(w_list).t().contiguous().index_select(1, inv)                          # (H, total)
+        res = torch.cat([F.embedding_bag(idx, code.values[h], offsets, mode="sum", per_sample_weights=psw[h])
+                         for h in range(H)], 1)
+        return G.index_reduce(0, ne // Nc, res, "amax", include_self=True)
 
     @staticmethod
     def _isolated_max(code: SideCode, isolated: Tensor, top: int = 24) -> Tensor:
@@ -372,9 +406,11 @@ class DeepPENet(nn.Module):
         only the top ``top`` entries are looked at, and only poses where none of them is isolated in
         some channel (very high overlap) fall back to the dense masked max.
         """
+        ninf = code.neg.new_tensor(float("-inf"))
+        if code.neg_sorted is None:         # training: few poses, the dense masked max is cheap
+            return torch.where(isolated[:, :, None], code.neg[None], ninf).amax(1)
         T = min(top, code.neg_sorted.shape[0])
         B, d = isolated.shape[0], code.neg.shape[1]
-        ninf = code.neg.new_tensor(float("-inf"))
         hit = _take(isolated.t(), code.neg_order[:T].reshape(-1)).view(T, d, B)     # (T, d, B)
         out = torch.where(hit, code.neg_sorted[:T, :, None], ninf).amax(0).t()      # sorted: max = first
         need = (~hit.any(0).t()) & isolated.any(1, keepdim=True)

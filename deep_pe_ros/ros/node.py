@@ -154,18 +154,22 @@ class Pairer:
 def confidence_of(res) -> float:
     """Published confidence in [0, 1].
 
-    The evaluator's calibrated confidence when it has one (Deep-PE); otherwise a proxy: the fraction
-    of putative correspondences that are inliers of the chosen pose (its correspondence count over
-    all correspondences). 0 when no pose was chosen.
+    The evaluator's calibrated confidence when it has one (Deep-PE); otherwise a proxy: the inlier
+    fraction of the chosen, refined pose (share of putative correspondences within the inlier
+    threshold, ``Result.inlier_fraction``; the winner's correspondence count over all correspondences
+    when that is missing). 0 when no pose was chosen.
     """
     conf = getattr(res, "confidence", None)
     if conf is not None and np.isfinite(conf):
         return float(np.clip(conf, 0.0, 1.0))
     best, n = int(getattr(res, "best", -1)), int(getattr(res, "num_correspondences", 0) or 0)
-    cc = getattr(res, "cc", None)
-    if best < 0 or n <= 0 or cc is None or best >= len(cc):
+    if best < 0 or n <= 0:
         return 0.0
-    return float(np.clip(float(cc[best]) / n, 0.0, 1.0))
+    frac = getattr(res, "inlier_fraction", None)
+    if frac is None:
+        cc = getattr(res, "cc", None)
+        frac = float(cc[best]) / n if cc is not None and best < len(cc) else 0.0
+    return float(np.clip(frac, 0.0, 1.0)) if np.isfinite(frac) else 0.0
 
 
 class KeyedThrottle:

@@ -1,0 +1,243 @@
+"""Run every evaluator and peer on the same pairs and write the report.
+
+Per pair, features, correspondences and SC2-PCR candidates are computed once; every evaluator then
+chooses from the very same candidates, so differences between rows are differences between
+evaluators. Each finished pair is appended to ``OUT/records.jsonl``; a rerun with the same options
+skips the pairs already there, so an interrupted benchmark resumes where it stopped.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import time
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+from typing import Dict, List, Optional
+
+import numpy as np
+
+from ..config import EVALUATORS, preset
+from ..evaluators import get_evaluator
+from ..metrics import inlier_ratio, is_success, pose_errors
+from ..pipeline import prepare, select, shortlist
+from ..sc2pcr import refine
+from .peers import PEERS, load_peers, timed_run
+
+DEFAULT_LAMBDAS = (0.1, 0.2, 0.3, 0.4, 0.5, 0.6, 0.7, 0.8, 0.9)
+DEFAULT_DELTAS = (0.1, 0.2, 0.3, 0.4, 0.5, 0.6, 0.7, 0.8, 0.9, 1.0)
+
+
+@dataclass
+class BenchOptions:
+    data: List[str]
+    out: str
+    evaluators: List[str] = field(default_factory=lambda: list(EVALUATORS))
+    peers: List[str] = field(default_factory=lambda: list(PEERS))
+    delta: float = 0.4
+    lambdas: List[float] = field(default_factory=lambda: list(DEFAULT_LAMBDAS))
+    deltas: List[float] = field(default_factory=lambda: list(DEFAULT_DELTAS))
+    limit: Optional[int] = None
+    extra_weights: Dict[str, str] = field(default_factory=dict)   # row name → Deep-PE weights file
+    max_correspondences: Optional[int] = None
+    progress: bool = True
+
+    def signature(self) -> str:
+        d = asdict(self)
+        for k in ("out", "limit", "progress", "data"):
+            d.pop(k)
+        return hashlib.sha1(json.dumps(d, sort_keys=True).encode()).hexdigest()[:12]
+
+
+class _Evaluators:
+    """Evaluators built once per (row, preset); a row whose evaluator cannot load says why."""
+
+    def __init__(self, opts: BenchOptions):
+        self.rows = list(opts.evaluators) + list(opts.extra_weights)
+        self.weights = dict(opts.extra_weights)
+        self.cache: Dict[tuple, object] = {}
+
+    def get(self, row: str, cfg):
+        key = (row, cfg.preset)
+        if key not in self.cache:
+            name = "deep_pe" if row in self.weights else row
+            c = cfg.replace(evaluator=name, weights=self.weights.get(row, cfg.weights))
+            try:
+                self.cache[key] = get_evaluator(name, c)
+            except Exception as exc:
+                self.cache[key] = f"unavailable ({str(exc).splitlines()[0] if str(exc) else type(exc).__name__})"
+        return self.cache[key]
+
+
+def _pair_record(pair: dict, set_name: str, opts: BenchOptions, evs: _Evaluators, peers: Dict[str, object]) -> dict:
+    kind = pair["kind"] or "indoor"
+    T_gt = pair["T"]
+    overrides = {"delta": opts.delta}
+    if np.isfinite(pair.get("voxel", np.nan)):
+        overrides["voxel_size"] = float(pair["voxel"])
+    if opts.max_correspondences:
+        overrides["max_correspondences"] = opts.max_correspondences
+    cfg = preset(kind, **overrides)
+    rec = {"set": set_name, "pair": pair["name"], "kind": kind, "overlap": float(pair.get("overlap", np.nan)),
+           "methods": {}, "unavailable": {}}
+    prep = prepare(pair["src"], pair["tgt"], cfg, need_knn="fs_tcd" in evs.rows)
+    cands = prep.candidates
+    corr = prep.ctx.corr
+    rec["num_correspondences"] = len(corr)
+    rec["num_candidates"] = len(cands)
+    rec["inlier_ratio"] = inlier_ratio(corr.P, corr.Q, T_gt, cfg.inlier_threshold)
+    ok_cands = is_success(cands.T, T_gt, kind) if len(cands) else np.zeros(0, bool)
+    rec["oracle"] = bool(ok_cands.any())
+    rec["oracle_in_shortlist"] = bool(ok_cands[shortlist(prep.cc, cfg)].any()) if len(cands) else False
+    rec["timings_ms"] = dict(prep.timings_ms)
+    for row in evs.rows:
+        ev = evs.get(row, cfg)
+        if isinstance(ev, str):
+            rec["unavailable"][row] = ev
+            continue
+        res = select(prep, ev, cfg)
+        rre, rte = pose_errors(res.transform, T_gt)
+        m = {"success": bool(is_success(res.transform, T_gt, kind)), "rre_deg": float(rre), "rte_m": float(rte),
+             "confidence": res.confidence, "failed": bool(res.failed),
+             "evaluation_ms": res.timings_ms.get("evaluation", 0.0), "refine_ms": res.timings_ms.get("refine", 0.0)}
+        m["total_ms"] = sum(prep.timings_ms.values()) + m["evaluation_ms"] + m["refine_ms"]
+        if res.best >= 0 and len(res.shortlist):
+            m["chosen_correct"] = bool(ok_cands[res.best])
+        # RR vs δ: per-candidate scores are independent of each other, so score everything once and
+        # re-run only the choice for every δ (FS-TCD keeps its own top-50 shortlist and is skipped).
+        if row != "fs_tcd" and len(cands):
+            all_scores = ev.score(cands, prep.ctx).score
+            by_delta = {}
+            for d in opts.deltas:
+                sl = shortlist(prep.cc, cfg.replace(delta=d))
+                pick = sl[np.lexsort((np.arange(len(sl)), -all_scores[sl]))[0]]
+                T = refine(cands.T[pick], corr.P, corr.Q, cfg.refine_threshold, cfg.refine_iters)
+                by_delta[str(d)] = bool(is_success(T, T_gt, kind))
+            m["success_by_delta"] = by_delta
+        rec["methods"][row] = m
+    for name, peer in peers.items():
+        if isinstance(peer, str):
+            rec["unavailable"][name] = peer
+            continue
+        T, ms, err = timed_run(peer, pair["src"], pair["tgt"], prep.ctx.source, prep.ctx.target, cfg.voxel_size,
+                               cfg.inlier_threshold)
+        rre, rte = pose_errors(T, T_gt)
+        rec["methods"][name] = {"success": bool(is_success(T, T_gt, kind)) and err is None, "rre_deg": float(rre),
+                                "rte_m": float(rte), "confidence": None, "failed": err is not None,
+                                "total_ms": ms + prep.timings_ms["features"] if name != "kiss_matcher" else ms,
+                                "peer_ms": ms, "error": err}
+    return rec
+
+
+def _machine() -> str:
+    import os
+    import platform
+
+    import torch
+
+    cpu = platform.processor() or "unknown CPU"
+    try:
+        for line in Path("/proc/cpuinfo").read_text().splitlines():
+            if line.startswith("model name"):
+                cpu = line.split(":", 1)[1].strip()
+                break
+    except OSError:
+        pass
+    return (f"{cpu}, {os.cpu_count()} cores, torch {torch.__version__} ({torch.get_num_threads()} threads), "
+            f"Python {platform.python_version()}, {platform.system()} {platform.machine()}")
+
+
+def run_bench(opts: BenchOptions) -> str:
+    """Run (or resume) the benchmark; write OUT/report.md, CSVs and plots; return the Markdown."""
+    from tqdm import tqdm
+
+    from ..data import load_pair
+    from .report import write_report
+
+    out = Path(opts.out)
+    out.mkdir(parents=True, exist_ok=True)
+    for unknown in set(opts.evaluators) - set(EVALUATORS):
+        raise ValueError(f"evaluators: unknown {unknown!r} (use {', '.join(EVALUATORS)})")
+    dirs = [Path(d) for d in opts.data]
+    for d in dirs:
+        if not d.is_dir():
+            raise ValueError(f"--data: not a directory: {d}")
+    sig = opts.signature()
+    rec_path = out / "records.jsonl"
+    done: Dict[tuple, dict] = {}
+    if rec_path.exists():
+        for line in rec_path.read_text().splitlines():
+            try:
+                r = json.loads(line)
+            except json.JSONDecodeError:
+                continue                       # a line cut short by an interrupt
+            if r.get("signature") == sig:
+                done[(r["set"], r["pair"])] = r
+    evs = _Evaluators(opts)
+    peers = load_peers(opts.peers)
+    jobs = []
+    for d in dirs:
+        manifest = d / "manifest.json"
+        names = ([p["file"] for p in json.loads(manifest.read_text())["pairs"]] if manifest.exists()
+                 else sorted(p.name for p in d.glob("*.npz")))
+        if not names:
+            raise ValueError(f"--data: no pair files in {d}")
+        jobs += [(d.name, d / n) for n in names[:opts.limit]]
+    records = []
+    t_start = time.perf_counter()
+    with rec_path.open("a") as log:
+        for set_name, path in tqdm(jobs, desc="bench", unit="pair", disable=not opts.progress):
+            key = (set_name, path.stem)
+            if key in done:
+                records.append(done[key])
+                continue
+            rec = _pair_record(load_pair(path), set_name, opts, evs, peers)
+            rec["signature"] = sig
+            log.write(json.dumps(rec) + "\n")
+            log.flush()
+            records.append(rec)
+    md = write_report(records, opts, out, machine=_machine(), wall_s=time.perf_counter() - t_start)
+    return md
+
+
+def _floats(text: str) -> List[float]:
+    try:
+        return [float(x) for x in text.split(",") if x.strip()]
+    except ValueError:
+        raise ValueError(f"expected comma-separated numbers, got {text!r}") from None
+
+
+def add_cli(subparsers) -> None:
+    p = subparsers.add_parser("bench", help="benchmark evaluators and peers on generated pair sets",
+                              description="Benchmark every evaluator and peer on the same pairs; writes "
+                                          "OUT/report.md, CSVs and plots, and prints the Markdown.")
+    p.add_argument("--data", nargs="+", required=True, help="pair directories (one test set each)")
+    p.add_argument("--evaluators", default=",".join(EVALUATORS), help="comma-separated evaluators")
+    p.add_argument("--peers", default=",".join(PEERS), help="comma-separated peers ('' for none)")
+    p.add_argument("--delta", type=float, default=0.4, help="CC pre-selection share δ (default 0.4)")
+    p.add_argument("--lambdas", default=",".join(map(str, DEFAULT_LAMBDAS)), help="λ values for FSRR")
+    p.add_argument("--deltas", default=",".join(map(str, DEFAULT_DELTAS)), help="δ values for RR vs δ")
+    p.add_argument("--limit", type=int, help="at most N pairs per set (quick runs)")
+    p.add_argument("--extra-weights", action="append", default=[], metavar="NAME=FILE",
+                   help="an extra Deep-PE row with other weights (ablations); repeatable")
+    p.add_argument("--max-correspondences", type=int, help="override the presets' correspondence cap")
+    p.add_argument("--quiet", action="store_true", help="no progress bar")
+    p.add_argument("--out", required=True, help="output directory")
+    p.set_defaults(func=run_cli)
+
+
+def run_cli(args) -> int:
+    extra = {}
+    for item in args.extra_weights:
+        if "=" not in item:
+            raise ValueError(f"--extra-weights: expected NAME=FILE, got {item!r}")
+        name, path = item.split("=", 1)
+        extra[name] = path
+    opts = BenchOptions(data=args.data, out=args.out,
+                        evaluators=[e for e in args.evaluators.split(",") if e],
+                        peers=[p for p in args.peers.split(",") if p], delta=args.delta,
+                        lambdas=_floats(args.lambdas), deltas=_floats(args.deltas), limit=args.limit,
+                        extra_weights=extra, max_correspondences=args.max_correspondences,
+                        progress=not args.quiet)
+    print(run_bench(opts))
+    return 0
