@@ -20,8 +20,13 @@ $(STAMP): requirements.txt setup.py
 	$(PY) -m pip install -q --no-deps --no-build-isolation -e .
 	@touch $(STAMP)
 
+# The node and the demo publisher as two processes over Fast DDS (shared memory, localhost only).
+DEMO_PARAMS ?= --params-file launch_configs/indoor.yaml
 demo: setup
-	$(PY) -m deep_pe_ros.ros.demo --pairs 10
+	@export ROS_DOMAIN_ID=$${ROS_DOMAIN_ID:-42} ROS_AUTOMATIC_DISCOVERY_RANGE=LOCALHOST FASTDDS_BUILTIN_TRANSPORTS=SHM; \
+	$(PY) -m deep_pe_ros.ros.node --ros-args -p evaluator:=cc -p lambda:=0.065 & node=$$!; \
+	$(PY) -m deep_pe_ros.ros.demo_publisher --pairs 10 --with-failure; rc=$$?; \
+	kill -INT $$node; wait $$node; exit $$rc
 
 lint: setup
 	$(VENV)/bin/ruff check deep_pe_ros test launch_configs setup.py

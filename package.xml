@@ -9,6 +9,10 @@
   <license>Apache-2.0</license>
 
   <exec_depend>rclpy</exec_depend>
+  <exec_depend>rcl_interfaces</exec_depend>
+  <exec_depend>builtin_interfaces</exec_depend>
+  <exec_depend>launch</exec_depend>
+  <exec_depend>launch_ros</exec_depend>
   <exec_depend>sensor_msgs</exec_depend>
   <exec_depend>geometry_msgs</exec_depend>
   <exec_depend>std_msgs</exec_depend>
@@ -20,7 +24,6 @@
   <exec_depend>python3-yaml</exec_depend>
   <!-- torch, open3d and rosbags have no rosdep keys on Ubuntu 24.04: install them with pip
        (see README, "Install on a ROS 2 Jazzy machine"). -->
-  <exec_depend>sensor_msgs_py</exec_depend>
 
   <test_depend>ament_flake8</test_depend>
   <test_depend>ament_pep257</test_depend>

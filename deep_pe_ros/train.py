@@ -1,7 +1,8 @@
 """Training Deep-PE from registration pair files (``deep-pe train``).
 
 A pair file is an ``.npz`` with ``src``, ``tgt`` (N×3 float32), ``T`` (4×4, source → target) and
-optionally ``kind`` ("indoor" / "outdoor", picks the preset), ``overlap``, ``voxel``.
+optionally ``kind`` ("indoor" / "outdoor", picks the preset) and ``voxel`` (the registration voxel; it
+overrides the preset's, as in the benchmark, unless ``voxel=`` / ``--voxel`` is given).
 
 Per pair, once (cached on disk, so later runs and resumed runs skip it): the pipeline's features,
 correspondences and SC2-PCR candidates (``pipeline.prepare`` when it exists, else the same stages called
@@ -101,7 +102,10 @@ def _pipeline_prepare(src: np.ndarray, tgt: np.ndarray, cfg: Config):
     except (ImportError, AttributeError):
         prepare = None
     if prepare is not None:
-        return prepare(Cloud(points=src), Cloud(points=tgt), cfg)
+        prep = prepare(Cloud(points=src), Cloud(points=tgt), cfg)
+        if isinstance(prep, tuple):
+            return prep
+        return prep.ctx, prep.candidates, prep.cc
     from . import features, matching, sc2pcr
 
     fs = features.from_config(src, cfg, what="source")
@@ -130,6 +134,8 @@ def prepare_pair(path, extractor, voxel: Optional[float] = None) -> PairData:
     tgt = np.asarray(z["tgt"], np.float32)
     T = np.asarray(z["T"], np.float64).reshape(4, 4)
     kind = str(z["kind"]) if "kind" in z.files else "indoor"
+    if voxel is None and "voxel" in z.files and np.isfinite(float(z["voxel"])):
+        voxel = float(z["voxel"])       # the registration voxel the pair was made for (as the benchmark does)
     cfg = pair_config(kind, voxel)
     ctx, cands, cc = _pipeline_prepare(src, tgt, cfg)
     two_s, two_t = extractor.extract(ctx)
@@ -144,8 +150,7 @@ def prepare_pair(path, extractor, voxel: Optional[float] = None) -> PairData:
     R = np.asarray(cands.R, np.float64).reshape(-1, 3, 3)
     t = np.asarray(cands.t, np.float64).reshape(-1, 3)
     cc = np.asarray(cc, np.int64).reshape(-1)
-    order = np.lexsort((np.arange(len(cc)), -cc))
-    short = np.sort(order[:cfg.shortlist_size(len(cc))])
+    short = np.argsort(-cc, kind="stable")[:cfg.shortlist_size(len(cc))]   # CC order, as the pipeline's
     return PairData(name=Path(path).name, kind=kind if kind in PRESETS else "indoor", voxel=v, t=cfg.t,
                     beta=BETA_VOXELS * v, src=two_s, tgt=two_t, T=T, mu=mu, M2=M2, n_gt=int(len(gt)),
                     cand_R=R.astype(np.float32), cand_t=t.astype(np.float32), cand_cc=cc,
@@ -375,12 +380,12 @@ def train(data_dir, val_dir, out, epochs: int = 20, resume=None, seed: int = 0, 
           progress: bool = True, ablation: str = "paa", lr: float = 1e-3, lr_min: float = 1e-5,
           n_pos: int = 10, n_neg: int = 10, device: str = "cpu", cache_dir=None, workers: int = 2,
           voxel: Optional[float] = None, threads: Optional[int] = None, max_steps_per_epoch: int = 0,
-          geo: bool = True, val_fraction: float = 0.1, log=None) -> dict:
+          geo: bool = True, val_fraction: float = 0.1, arch: Optional[dict] = None, log=None) -> dict:
     """Train Deep-PE; returns {"out", "checkpoint", "history", "best"}. See the module docstring.
 
     ``val_dir=None`` holds out ``val_fraction`` of the training pairs. ``max_steps_per_epoch`` > 0
     caps an epoch (quick experiments). ``ablation="nn_residual"`` replaces PAA by the nearest
-    neighbour's feature residual (paper Tables E/F).
+    neighbour's feature residual (paper Tables E/F). ``arch`` overrides other Arch fields (d, k, ...).
     """
     import torch
 
@@ -410,7 +415,7 @@ def train(data_dir, val_dir, out, epochs: int = 20, resume=None, seed: int = 0, 
             log(f"resuming {resume}: keeping its mixer {model.arch.mixer!r}")
     else:
         torch.manual_seed(seed)
-        model = DeepPENet(Arch(mixer=ablation, geo=geo)).to(dev)
+        model = DeepPENet(Arch(**{"mixer": ablation, "geo": geo, **(arch or {})})).to(dev)
     arch = model.arch
 
     train_paths = list_pairs(data_dir)
@@ -465,7 +470,7 @@ def train(data_dir, val_dir, out, epochs: int = 20, resume=None, seed: int = 0, 
             value.backward()
             clip_gradients(model, 5.0)
             opt.step()
-            losses.append(float(value))
+            losses.append(float(value.detach()))
             if j % 10 == 0:
                 bar.set_postfix(loss=f"{np.mean(losses[-50:]):.4f}")
         bar.close()

@@ -39,7 +39,10 @@ def domain_id() -> int:
 
 
 def setup_ros_env(env: Optional[Dict[str, str]] = None) -> Dict[str, str]:
-    """Isolation variables, applied to ``env`` (default: this process's environment) and returned."""
+    """Isolation variables, applied to ``env`` (default: this process's environment) and returned.
+
+    Must run before rclpy.init() of a context in this process: rcl reads them at init.
+    """
     env = os.environ if env is None else env
     env["ROS_DOMAIN_ID"] = str(domain_id())
     env["ROS_AUTOMATIC_DISCOVERY_RANGE"] = "LOCALHOST"
@@ -47,15 +50,17 @@ def setup_ros_env(env: Optional[Dict[str, str]] = None) -> Dict[str, str]:
     # 212 kB loopback socket buffers (UDP loses most back-to-back 200 kB messages here).
     env.setdefault("FASTDDS_BUILTIN_TRANSPORTS", "SHM")
     env.setdefault("RMW_IMPLEMENTATION", "rmw_fastrtps_cpp")
+    return env
+
+
+def child_env() -> Dict[str, str]:
+    """Environment of a node subprocess: isolation plus the source tree on PYTHONPATH."""
+    env = setup_ros_env(dict(os.environ))
     env["RCUTILS_COLORIZED_OUTPUT"] = "0"
     env["PYTHONUNBUFFERED"] = "1"
     env["PYTHONPATH"] = os.pathsep.join([str(REPO)] + [p for p in env.get("PYTHONPATH", "").split(os.pathsep)
                                                         if p])
     return env
-
-
-def child_env() -> Dict[str, str]:
-    return setup_ros_env(dict(os.environ))
 
 
 def load_real_pair():
@@ -134,6 +139,7 @@ class Client:
         self.confidences: List[float] = []
         self.failures: List[bool] = []
         self.diagnostics: List = []
+        self.aligned: List = []
         out = QoSProfile(depth=50, reliability=ReliabilityPolicy.RELIABLE)
         self.subs = [
             self.node.create_subscription(TransformStamped, f"/{node}/transform",
@@ -145,6 +151,8 @@ class Client:
             self.node.create_subscription(DiagnosticArray, "/diagnostics",
                                           lambda m: self._add(self.diagnostics, m), out),
         ]
+        self.node.create_subscription(PointCloud2, f"/{node}/aligned_cloud",
+                                      lambda m: self._add(self.aligned, m), out)
         self.executor = SingleThreadedExecutor(context=self.node.context)
         self.executor.add_node(self.node)
         self._spin = threading.Thread(target=self.executor.spin, daemon=True)
@@ -224,6 +232,7 @@ class Client:
 
     def close(self) -> None:
         self.executor.shutdown(timeout_sec=2.0)
+        self._spin.join(timeout=2.0)
         self.node.destroy_node()
 
 

@@ -342,12 +342,16 @@ class TestSynchronized:
                     for v in client.call(params.get_parameters(list(names))).values]
 
         for bad in ({"delta": 1.5}, {"delta": 0.0}, {"k": 0}, {"voxel_size": -1.0}, {"evaluator": "bogus"},
-                    {"pairing": "sometimes"}, {"lambda": 2.0}):
+                    {"pairing": "sometimes"}, {"lambda": 2.0}, {"k": 3.5}, {"reliable_qos": True}):
             (r,) = set_(**bad)
             assert not r.successful and r.reason, bad
+        # Weights that cannot be loaded are refused with the loader's reason; atomically, nothing changes.
+        req = [Parameter("evaluator", value="deep_pe"), Parameter("weights", value="/nonexistent/w.pt")]
+        r = client.call(params.set_parameters_atomically(req)).result
+        assert not r.successful and "w.pt" in r.reason, r.reason
         (r,) = set_(delta=0.0)
         assert "delta" in r.reason
-        assert get("delta", "k", "evaluator") == [0.4, 16, "cc"]
+        assert get("delta", "k", "evaluator", "weights") == [0.4, 16, "cc", ""]
         listed = client.call(params.list_parameters([], 0)).result.names
         assert {p.name for p in P.PARAMS} <= set(listed)
         # config resets the preset-derived values; later entries of the same request still win.
@@ -408,7 +412,14 @@ class TestLatestTarget:
     """A node in latest_target pairing with reliable QoS; the target is latched."""
 
     def test_latest_target_registers_every_source_against_latched_target(self, latest_node, real):
+        from rclpy.parameter import Parameter
+
+        from deep_pe_ros.ros.pointcloud2 import read_xyz
+
         node, client = latest_node
+        params = client.parameters()
+        (r,) = client.call(params.set_parameters([Parameter("publish_aligned_cloud", value=True)])).results
+        assert r.successful
         for i, seed in enumerate((11, 12)):
             src, T_gt = _moved_source(real, seed)
             st = rh.stamp(700 + i, 5)
@@ -416,7 +427,20 @@ class TestLatestTarget:
             client.wait_results(i + 1)
             assert client.failures[-1] is False, node.log()
             _assert_pose(client.transforms[-1], T_gt, st)
+        aligned = client.aligned[-1]
+        assert aligned.header.frame_id == "map" and aligned.header.stamp == st
+        moved = read_xyz(aligned)
+        assert len(moved) == len(src)
+        assert np.median(np.linalg.norm(moved - transform_points(T_gt, src), axis=1)) < 0.3
         # One latched target served every pair; its second copy (two subscriptions) was ignored.
         processed = lambda: client.last_diag().get("pairs_processed") == "2"  # noqa: E731
         assert rh.wait_until(processed, 5.0), client.last_diag()
         assert client.last_diag()["target_clouds"] == "1"
+
+    def test_demo_publisher_scores_the_node(self, latest_node, real):
+        """`make demo` in small: the demo streams pairs with ground truth and scores every answer."""
+        node, _ = latest_node
+        out = subprocess.run([sys.executable, "-m", "deep_pe_ros.ros.demo_publisher", "--pairs", "2"],
+                             cwd=rh.REPO, env=rh.child_env(), capture_output=True, text=True, timeout=150)
+        assert out.returncode == 0, out.stdout + out.stderr + node.log()
+        assert "2/2 answered, 2 within RRE < 15 deg" in out.stdout, out.stdout

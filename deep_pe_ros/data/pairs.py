@@ -87,7 +87,7 @@ class IndoorParams:
     pose_jitter_deg: float = 0.4     # per-view pose error of the fusion (rotation, deg)
     pose_jitter_m: float = 0.01      # ... (translation, m)
     clutter: float = 1.0
-    pairs_per_scene: int = 6
+    pairs_per_scene: int = 4
 
     def to_dict(self) -> dict:
         d = {k: getattr(self, k) for k in self.__dataclass_fields__ if k != "camera"}
@@ -103,12 +103,12 @@ class OutdoorParams:
     lidar: SpinningLidar = field(default_factory=SpinningLidar)
     street_length: float = 160.0
     min_distance: float = 10.0        # KITTI protocol: pairs at least 10 m apart
-    distance: dict = field(default_factory=lambda: {"hi": (10.0, 20.0), "lo": (25.0, 60.0), "any": (10.0, 20.0)})
+    distance: dict = field(default_factory=lambda: {"hi": (10.0, 13.0), "lo": (25.0, 60.0), "any": (10.0, 13.0)})
     station_step: float = 0.5         # scans are taken on a 0.5 m grid of stations
     max_points: int = 120000
     big_voxel: float = 0.10           # pre-downsampling when a scan has more than max_points
     clutter: float = 1.0
-    pairs_per_scene: int = 6
+    pairs_per_scene: int = 4
     tries_per_pair: int = 6
 
     def to_dict(self) -> dict:
@@ -191,6 +191,7 @@ def outdoor_scene_pairs(scene_seed: int, rng: np.random.Generator, lo: float, hi
     stations = np.arange(0.0, params.street_length + 1e-9, params.station_step)
     poses = drive_poses(street, stations, rng)
     lidar = params.lidar
+    beams = lidar.directions(rng)  # one device per drive
     voxel = VOXEL["outdoor"]
     dmin, dmax = params.distance.get(bin_name, params.distance["any"])
     dmin = max(dmin, params.min_distance)
@@ -199,7 +200,7 @@ def outdoor_scene_pairs(scene_seed: int, rng: np.random.Generator, lo: float, hi
     def scan(k: int):
         if k not in cache:
             srng = np.random.default_rng([scene_seed, 7, k])  # per-station stream: order-independent
-            pts = lidar.render(scene, poses[k], srng)
+            pts = lidar.render(scene, poses[k], srng, beams)
             if len(pts) > params.max_points:
                 pts = voxel_down(pts, params.big_voxel)
                 pts = _cap(pts, params.max_points, srng)

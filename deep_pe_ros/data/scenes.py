@@ -884,8 +884,27 @@ def fence(mb, rng, length: float) -> None:
             mb.box([0, 0, h / 2], [length, 0.02, h - 0.3])
 
 
+def truck(mb, rng):
+    L, W, H = rng.uniform(5.5, 9.0), rng.uniform(2.2, 2.5), rng.uniform(2.4, 3.4)
+    cab = rng.uniform(1.6, 2.2)
+    mb.box([-cab / 2, 0, 0.5 + H / 2], [L - cab, W, H])                     # cargo box
+    mb.box([(L - cab) / 2, 0, 0.45 + 1.1], [cab, W * 0.95, 2.2])          # cab
+    for x in (-L / 2 + 1.2, -L / 2 + 2.4, L / 2 - 0.9):
+        for sy in (-1, 1):
+            mb.cylinder([x, sy * (W / 2 - 0.15), 0.45], 0.45, 0.3, rot_x(sy * -np.pi / 2), seg=12)
+    return L, W
+
+
+def _parked(mb, rng):
+    return truck(mb, rng) if rng.random() < 0.08 else car(mb, rng)
+
+
 def make_street(rng: np.random.Generator, length: float = 160.0, clutter_density: float = 1.0) -> Street:
-    """A curved street with sidewalks, facades on both sides, parked cars, trees, poles and walls."""
+    """A curved street with sidewalks, facades on both sides, parked cars, trees, poles, fences, hedges.
+
+    Cross streets, driveways and front-yard clutter break the along-road sameness that would otherwise let
+    a registration slide two scans onto each other along the street.
+    """
     amp = rng.uniform(0.0, 10.0)
     wavelength = rng.uniform(180.0, 400.0)
     phase = rng.uniform(0, 2 * np.pi)
@@ -896,24 +915,56 @@ def make_street(rng: np.random.Generator, length: float = 160.0, clutter_density
     st = Street(np.zeros((0, 3)), np.zeros((0, 3)), length, amp, wavelength, phase, slope, bumps, road_half)
     mb = MeshBuilder()
     counts: dict = {}
-    # Ground: heightfield with small-scale roughness.
-    xs = np.arange(-40.0, length + 40.0, 1.0)
+
+    def bump(k, n=1):
+        counts[k] = counts.get(k, 0) + n
+
+    x0, x1 = -40.0, length + 40.0
+    # Cross streets: intervals of x where a side has no frontage but a perpendicular road.
+    crossings = []
+    x = x0 + rng.uniform(20.0, 80.0)
+    while x < x1 - 20:
+        crossings.append((x, rng.uniform(8.0, 14.0), rng.choice([-1, 0, 1])))  # centre, width, side (0 both)
+        x += rng.uniform(60.0, 140.0)
+    bump("crossing", len(crossings))
+
+    def blocked(side, xa, xb):
+        return any(xa < c + w / 2 and xb > c - w / 2 and (s == 0 or s == side) for c, w, s in crossings)
+
+    xs = np.arange(x0, x1, 1.0)
     ys = np.arange(-50.0, 50.0 + 1e-9, 1.0)
     X, Y = np.meshgrid(xs, ys, indexing="ij")
     off_road = np.abs(Y - st.centre_y(X)) > road_half + 1.0
     Z = st.ground_z(X, Y) + rng.normal(0, 0.01, X.shape) + off_road * rng.normal(0, 0.05, X.shape)
     mb.heightfield(xs, ys, Z)
     for side in (-1, 1):
-        sw = rng.uniform(1.5, 4.0)  # sidewalk width
+        sw = rng.uniform(1.5, 3.5)  # sidewalk width
         curb = rng.uniform(0.1, 0.18)
-        for x in np.arange(-40.0, length + 40.0, 4.0):  # sidewalk slabs (curb edge)
+        for x in np.arange(x0, x1, 4.0):  # sidewalk slabs (curb edge), gaps at driveways and crossings
+            if blocked(side, x, x + 4.0) or rng.random() < 0.12:
+                continue
             p, h = _frame_at(st, x + 2.0, side * (road_half + sw / 2))
-            mb.box([p[0], p[1], float(st.ground_z(*p)) + curb / 2 - 0.1], [4.1, sw, curb + 0.2], rot_z(h))
+            c = curb + rng.normal(0, 0.015)
+            mb.box([p[0], p[1], float(st.ground_z(*p)) + c / 2 - 0.1], [4.05, sw, c + 0.2], rot_z(h))
+        for c, w, s in crossings:  # buildings along the cross street
+            if s not in (0, side):
+                continue
+            for k in range(int(rng.integers(1, 4))):
+                d = side * (road_half + sw + rng.uniform(8.0, 14.0) + k * rng.uniform(12, 22))
+                for e in (-1, 1):
+                    p, h = _frame_at(st, c + e * (w / 2 + rng.uniform(1.0, 4.0)), d)
+                    part = MeshBuilder()
+                    building(part, rng, rng.uniform(8.0, 12.0), rng.uniform(8, 12), rng.uniform(5.0, 15.0))
+                    _place(mb, part, p, h + e * np.pi / 2, float(st.ground_z(*p)))  # facing the cross street
+                    bump("building")
         # Buildings / walls / hedges along the side.
-        x = -40.0 + rng.uniform(0, 10)
-        while x < length + 40.0:
+        x = x0 + rng.uniform(0, 10)
+        while x < x1:
             w = rng.uniform(8.0, 30.0)
-            setback = rng.uniform(0.5, 9.0)
+            if blocked(side, x, x + w):
+                x += 2.0
+                continue
+            setback = rng.uniform(0.3, 6.0)
             p, h = _frame_at(st, x + w / 2, side * (road_half + sw + setback))
             z0 = float(st.ground_z(*p))
             yaw = h if side < 0 else h + np.pi  # building front (+y local) faces the road
@@ -922,72 +973,81 @@ def make_street(rng: np.random.Generator, length: float = 160.0, clutter_density
                 part = MeshBuilder()
                 building(part, rng, w, rng.uniform(8, 15), rng.uniform(5.0, 20.0))
                 _place(mb, part, p, yaw, z0)
-                counts["building"] = counts.get("building", 0) + 1
+                bump("building")
                 if setback > 2.5 and rng.random() < 0.7:  # front yard: hedge or fence, bushes
                     q, _ = _frame_at(st, x + w / 2, side * (road_half + sw + 0.5))
                     part = MeshBuilder()
                     if rng.random() < 0.5:
                         hedge(part, rng, w * rng.uniform(0.5, 0.95))
-                        counts["hedge"] = counts.get("hedge", 0) + 1
+                        bump("hedge")
                     else:
                         fence(part, rng, w * rng.uniform(0.5, 0.95))
-                        counts["fence"] = counts.get("fence", 0) + 1
+                        bump("fence")
                     _place(mb, part, q, h, float(st.ground_z(*q)))
-                    for _ in range(int(rng.integers(0, 4))):
-                        q, _ = _frame_at(st, x + rng.uniform(0, w), side * (road_half + sw + rng.uniform(1.0, setback)))
-                        r = rng.uniform(0.4, 1.2)
-                        mb.ellipsoid([q[0], q[1], float(st.ground_z(*q)) + r * 0.6], [r, r, r * 0.9],
-                                     n_lat=5, n_lon=9, bump=0.3, rng=rng)
-                        counts["bush"] = counts.get("bush", 0) + 1
-            elif r < 0.9:  # open lot behind a fence, with a few bushes
+            elif r < 0.9:  # open lot behind a fence
                 part = MeshBuilder()
                 fence(part, rng, w)
                 _place(mb, part, p, h, z0)
-                counts["fence"] = counts.get("fence", 0) + 1
-                for _ in range(int(rng.integers(1, 5))):
-                    q, _ = _frame_at(st, x + rng.uniform(0, w), side * (road_half + sw + setback + rng.uniform(1, 8)))
-                    r = rng.uniform(0.5, 1.5)
-                    mb.ellipsoid([q[0], q[1], float(st.ground_z(*q)) + r * 0.5], [r, r * 1.2, r],
+                bump("fence")
+            for _ in range(int(rng.integers(0, 5))):  # bushes, planters, mounds in front
+                q, _ = _frame_at(st, x + rng.uniform(0, w), side * (road_half + sw + rng.uniform(0.5, setback + 6)))
+                gz = float(st.ground_z(*q))
+                r2 = rng.uniform(0.4, 1.5)
+                k = rng.integers(3)
+                if k == 0:
+                    mb.ellipsoid([q[0], q[1], gz + r2 * 0.6], [r2, r2 * rng.uniform(0.7, 1.3), r2 * 0.9],
                                  n_lat=5, n_lon=9, bump=0.3, rng=rng)
-                    counts["bush"] = counts.get("bush", 0) + 1
-            x += w + (rng.uniform(0.0, 3.0) if rng.random() < 0.6 else rng.uniform(3.0, 12.0))
+                    bump("bush")
+                elif k == 1:
+                    size = [rng.uniform(0.8, 4.0), rng.uniform(0.8, 2.5), rng.uniform(0.2, 0.8)]
+                    mb.box([q[0], q[1], gz + size[2] / 2 - 0.1], size, rot_z(h + rng.normal(0, 0.3)))
+                    bump("planter")
+                else:
+                    mb.ellipsoid([q[0], q[1], gz - 0.3], [2 * r2, 2 * r2, rng.uniform(0.4, 1.0)],
+                                 n_lat=5, n_lon=10, bump=0.1, rng=rng)
+                    bump("mound")
+            x += w + (rng.uniform(0.0, 3.0) if rng.random() < 0.75 else rng.uniform(3.0, 10.0))
         # Poles, trees, parked cars.
-        x = -30.0 + rng.uniform(0, 15)
-        while x < length + 30:
+        x = x0 + 10 + rng.uniform(0, 15)
+        while x < x1 - 10:
             p, h = _frame_at(st, x, side * (road_half + 0.5))
             part = MeshBuilder()
             if rng.random() < 0.6:
                 lamp_post(part, rng, np.pi / 2 if side < 0 else -np.pi / 2)
-                counts["pole"] = counts.get("pole", 0) + 1
+                bump("pole")
             else:
                 sign_post(part, rng, 0.0)
-                counts["sign"] = counts.get("sign", 0) + 1
+                bump("sign")
             _place(mb, part, p, h, float(st.ground_z(*p)))
-            x += rng.uniform(12.0, 35.0) / clutter_density
-        if rng.random() < 0.7:
-            x = -30.0 + rng.uniform(0, 8)
-            spacing = rng.uniform(7.0, 15.0)
-            while x < length + 30:
-                p, h = _frame_at(st, x, side * (road_half + sw * rng.uniform(0.4, 0.8)))
+            x += rng.uniform(8.0, 25.0) / clutter_density
+        if rng.random() < 0.85:
+            x = x0 + 10 + rng.uniform(0, 8)
+            spacing = rng.uniform(6.0, 14.0)
+            while x < x1 - 10:
+                if not blocked(side, x - 2, x + 2):
+                    p, h = _frame_at(st, x, side * (road_half + sw * rng.uniform(0.4, 0.8)))
+                    part = MeshBuilder()
+                    tree(part, rng)
+                    _place(mb, part, p, rng.uniform(0, 2 * np.pi), float(st.ground_z(*p)))
+                    bump("tree")
+                x += spacing * rng.uniform(0.6, 1.6)
+        x = x0 + 10 + rng.uniform(0, 10)
+        while x < x1 - 10:
+            if rng.random() < 0.75 * clutter_density and not blocked(side, x - 3, x + 6):
                 part = MeshBuilder()
-                tree(part, rng)
-                _place(mb, part, p, rng.uniform(0, 2 * np.pi), float(st.ground_z(*p)))
-                counts["tree"] = counts.get("tree", 0) + 1
-                x += spacing * rng.uniform(0.7, 1.5)
-        x = -30.0 + rng.uniform(0, 10)
-        while x < length + 30:
-            if rng.random() < 0.6 * clutter_density:
-                part = MeshBuilder()
-                L, W = car(part, rng)
-                p, h = _frame_at(st, x, side * (road_half - W / 2 - rng.uniform(0.1, 0.4)))
-                _place(mb, part, p, h + rng.normal(0, 0.03) + (np.pi if rng.random() < 0.3 else 0.0),
+                L, W = _parked(part, rng)
+                p, h = _frame_at(st, x + L / 2, side * (road_half - W / 2 - rng.uniform(0.1, 0.5)))
+                _place(mb, part, p, h + rng.normal(0, 0.05) + (np.pi if rng.random() < 0.3 else 0.0),
                        float(st.ground_z(*p)))
-                counts["car"] = counts.get("car", 0) + 1
-                x += L + rng.uniform(0.5, 2.5)
+                bump("car")
+                x += L + rng.uniform(0.5, 3.0)
             else:
                 x += rng.uniform(3.0, 15.0)
-        for _ in range(int(rng.poisson(clutter_density * length / 25.0))):  # bins, bollards, benches, boxes
-            p, h = _frame_at(st, rng.uniform(-20, length + 20), side * (road_half + sw * rng.uniform(0.2, 0.9)))
+        for _ in range(int(rng.poisson(clutter_density * length / 10.0))):  # bins, bollards, benches, boxes
+            xa = rng.uniform(-20, length + 20)
+            if blocked(side, xa - 1, xa + 1):
+                continue
+            p, h = _frame_at(st, xa, side * (road_half + sw * rng.uniform(0.2, 0.9)))
             z0 = float(st.ground_z(*p))
             k = rng.integers(3)
             if k == 0:
@@ -999,14 +1059,14 @@ def make_street(rng: np.random.Generator, length: float = 160.0, clutter_density
                 mb.box([p[0], p[1], z0 + 0.45], [1.6, 0.45, 0.05], rot_z(h))
                 mb.box([p[0], p[1], z0 + 0.22], [1.4, 0.08, 0.45], rot_z(h))
                 mb.box([p[0], p[1], z0 + 0.75], [1.6, 0.05, 0.45], rot_z(h) @ rot_x(0.2))
-            counts["street_furniture"] = counts.get("street_furniture", 0) + 1
+            bump("street_furniture")
     for _ in range(int(rng.poisson(clutter_density * length / 60.0))):  # cars driving (frozen) in the lanes
         part = MeshBuilder()
         L, W = car(part, rng)
         lane = road_half * rng.uniform(0.25, 0.5)  # oncoming lane only: the ego car drives on the right
         p, h = _frame_at(st, rng.uniform(-20, length + 20), lane)
         _place(mb, part, p, h + np.pi, float(st.ground_z(*p)))
-        counts["car"] = counts.get("car", 0) + 1
+        bump("car")
     st.vertices, st.triangles = mb.arrays()
     st.counts = counts
     return st

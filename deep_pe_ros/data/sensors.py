@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import json
 from dataclasses import asdict, dataclass
+from typing import Optional
 
 import numpy as np
 import open3d as o3d
@@ -112,7 +113,7 @@ class SpinningLidar:
     graze_lo: float = 0.02
     graze_hi: float = 0.08
     dropout: float = 0.03
-    beam_jitter_deg: float = 0.02  # per-beam elevation calibration error, fixed per scan
+    beam_jitter_deg: float = 0.02  # per-beam elevation calibration error of the device
 
     def directions(self, rng: np.random.Generator) -> np.ndarray:
         el = np.deg2rad(np.linspace(self.v_fov_deg[0], self.v_fov_deg[1], self.beams)
@@ -121,9 +122,14 @@ class SpinningLidar:
         E, A = np.meshgrid(el, az, indexing="ij")
         return np.stack([np.cos(E) * np.cos(A), np.cos(E) * np.sin(A), np.sin(E)], -1).reshape(-1, 3)
 
-    def render(self, scene, sensor_to_world: np.ndarray, rng: np.random.Generator) -> np.ndarray:
-        """Noisy points (n, 3) float64 in the LiDAR frame (unit directions: ray parameter = range)."""
-        d = self.directions(rng)
+    def render(self, scene, sensor_to_world: np.ndarray, rng: np.random.Generator,
+               directions: Optional[np.ndarray] = None) -> np.ndarray:
+        """Noisy points (n, 3) float64 in the LiDAR frame (unit directions: ray parameter = range).
+
+        Pass the ``directions`` of one sensor for all scans of a drive: its beam calibration error is a
+        property of the device, not of the scan.
+        """
+        d = self.directions(rng) if directions is None else directions
         R, c = sensor_to_world[:3, :3], sensor_to_world[:3, 3]
         r, cos = cast(scene, c, d @ R.T)
         ok = np.isfinite(r) & (r >= self.min_range) & (r <= self.max_range)

@@ -107,11 +107,13 @@ class RoomTrajectory:
 
 
 def drive_poses(street: Street, stations: np.ndarray, rng: np.random.Generator, height: float = 1.73,
-                lane: float = -0.3) -> np.ndarray:
+                lane: float = -0.3, sway_deg: float = 0.5) -> np.ndarray:
     """LiDAR-to-world poses at the given stations (x along the road), driving in the right-hand lane.
 
     The car follows the centre line at ``lane`` * road half-width, with a slow lateral wander, its pitch and
-    roll following the ground so the scans tilt like a real car's on a slope.
+    roll following the ground so the scans tilt like a real car's on a slope, plus suspension sway
+    (``sway_deg`` sigma in pitch and roll, 2 cm in height): a fraction of a degree moves the ground rings
+    by decimetres, so two scans do not share the same ring pattern around the sensor.
     """
     x = np.asarray(stations, dtype=np.float64)
     wander = _smooth(rng, x / 100.0, 0.4, max_freq=2.0)
@@ -122,8 +124,9 @@ def drive_poses(street: Street, stations: np.ndarray, rng: np.random.Generator, 
     yaw = h + _smooth(rng, x / 100.0, 0.02, max_freq=3.0)
     e = 1.0
     gz = street.ground_z(px, py)
-    pitch = -np.arctan((street.ground_z(px + e * np.cos(yaw), py + e * np.sin(yaw)) - gz) / e)
-    roll = np.arctan((street.ground_z(px - e * np.sin(yaw), py + e * np.cos(yaw)) - gz) / e)
+    sway = np.deg2rad(sway_deg) * rng.normal(size=(2, len(x)))
+    pitch = -np.arctan((street.ground_z(px + e * np.cos(yaw), py + e * np.sin(yaw)) - gz) / e) + sway[0]
+    roll = np.arctan((street.ground_z(px - e * np.sin(yaw), py + e * np.cos(yaw)) - gz) / e) + sway[1]
     cy, sy, cp, sp, cr, sr = np.cos(yaw), np.sin(yaw), np.cos(pitch), np.sin(pitch), np.cos(roll), np.sin(roll)
     R = np.empty((len(x), 3, 3))  # R = Rz(yaw) Ry(pitch) Rx(roll)
     R[:, 0, 0], R[:, 0, 1], R[:, 0, 2] = cy * cp, cy * sp * sr - sy * cr, cy * sp * cr + sy * sr
@@ -131,5 +134,5 @@ def drive_poses(street: Street, stations: np.ndarray, rng: np.random.Generator, 
     R[:, 2, 0], R[:, 2, 1], R[:, 2, 2] = -sp, cp * sr, cp * cr
     T = np.tile(np.eye(4), (len(x), 1, 1))
     T[:, :3, :3] = R
-    T[:, 0, 3], T[:, 1, 3], T[:, 2, 3] = px, py, gz + height
+    T[:, 0, 3], T[:, 1, 3], T[:, 2, 3] = px, py, gz + height + rng.normal(0.0, 0.02, len(x))
     return T

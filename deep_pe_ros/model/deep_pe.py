@@ -36,7 +36,6 @@ from .extractor import KINDS, FPFHExtractor, TwoLevel
 
 MIXERS = ("paa", "nn_residual")
 LOGIT_CLAMP = 30.0
-warnings.filterwarnings("ignore", message="index_reduce\\(\\) is in beta")
 
 
 @dataclass
@@ -313,6 +312,8 @@ class DeepPENet(nn.Module):
         table = None
         if not torch.is_grad_enabled() and a.mixer == "paa":
             table = torch.einsum("ihc,jhc->ijh", Q, K).reshape(-1, a.heads) / math.sqrt(dh)
+            if a.geo:
+                table += self.geo_logit.bias
         neg_sorted = neg_order = None
         if not torch.is_grad_enabled():     # many poses: pre-sort for _isolated_max's shortcut
             neg_sorted, neg_order = torch.sort(-Fc, dim=0, descending=True)
@@ -351,11 +352,14 @@ class DeepPENet(nn.Module):
         if a.mixer == "paa":
             i = _take(i_ne, cr)
             if code.table is not None:
-                logit = _take(code.table, i * Mf + cols)
+                logit = _take(code.table, i * Mf + cols)          # geo bias already folded in
             else:
                 logit = (_take(code.Q, i) * _take(code.K, cols)).sum(-1) / math.sqrt(dh)
+                if a.geo:
+                    logit = logit + self.geo_logit.bias
             if a.geo:
-                logit = logit + self.geo_logit(torch.stack([u, cos], -1))
+                gw = self.geo_logit.weight                            # (H, 2): per-head weights of u, cos
+                logit = torch.addcmul(torch.addcmul(logit, u[:, None], gw[:, 0]), cos[:, None], gw[:, 1])
             # Softmax over the k slots: the ones beyond t (or missing) hold zero features, i.e. logit 0
             # and value 0, so they appear only in the denominator (k − count times exp(0)). Logits are
             # clamped to ±LOGIT_CLAMP so exp needs no running max and the denominator stays > 0.
@@ -393,13 +397,15 @@ class DeepPENet(nn.Module):
         pos = torch.cat(pos_list)
         inv = torch.empty_like(pos).index_put_((pos,), torch.arange(len(pos), device=dev))  # slot → source
         idx = _take(torch.cat(idx_list), inv)
-        psw = torch.cat(w_list).t().contiguous().index_select(1, inv)                          # (H, total)
+        psw = _take(torch.cat(w_list), inv).t().contiguous()                                    # (H, total)
         res = torch.cat([F.embedding_bag(idx, code.values[h], offsets, mode="sum", per_sample_weights=psw[h])
                          for h in range(H)], 1)
-        return G.index_reduce(0, ne // Nc, res, "amax", include_self=True)
+        with warnings.catch_warnings():     # "index_reduce() is in beta": it is exactly what we need
+            warnings.simplefilter("ignore", UserWarning)
+            return G.index_reduce(0, ne // Nc, res, "amax", include_self=True)
 
     @staticmethod
-    def _isolated_max(code: SideCode, isolated: Tensor, top: int = 24) -> Tensor:
+    def _isolated_max(code: SideCode, isolated: Tensor, top: int = 16) -> Tensor:
         """Per pose, the channel-wise max of −F over its isolated points (−inf where none), (B, d).
 
         −F is sorted per channel once per pair, so the max is the first isolated entry of the order:
@@ -440,7 +446,7 @@ class DeepPENet(nn.Module):
         return self.head(G).squeeze(-1)
 
     @torch.no_grad()
-    def predict(self, geom: PairGeometry, R, t, chunk: int = 64, code=None) -> np.ndarray:
+    def predict(self, geom: PairGeometry, R, t, chunk: int = 128, code=None) -> np.ndarray:
         """Sigmoid confidences (S,) of many poses, in eval mode and in chunks of ``chunk`` poses."""
         was = self.training
         self.eval()

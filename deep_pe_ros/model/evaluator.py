@@ -14,20 +14,22 @@ from pathlib import Path
 import numpy as np
 import torch
 
+from ..evaluators import Evaluator
 from ..structures import Candidates, Scores
 from .weights import WeightsError, default_weights_path, load_weights, resolve_device
 
 _TOKENS = itertools.count()
 
 
-class DeepPEEvaluator:
+class DeepPEEvaluator(Evaluator):
     """``score`` returns sigmoid confidences (higher is better) as both score and confidence."""
 
     name = "deep_pe"
     has_confidence = True
 
     def __init__(self, config, weights: str | Path | None = None, device: str | None = None,
-                 chunk: int = 64):
+                 chunk: int = 128):
+        super().__init__(config)
         path = weights or getattr(config, "weights", "") or default_weights_path(config.preset)
         self.path = Path(path)
         self.device = resolve_device(device or config.device)

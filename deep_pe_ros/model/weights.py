@@ -15,7 +15,6 @@ naming the file, because a silently half-loaded evaluator would pick poses at ra
 from __future__ import annotations
 
 import json
-import math
 import warnings
 from pathlib import Path
 from typing import Optional, Tuple
@@ -119,12 +118,9 @@ def default_weights_path(preset: str = "indoor") -> Path:
 
 
 def resolve_device(device: str = "auto") -> torch.device:
+    """``auto`` → CUDA when available, else CPU; an explicit ``cuda`` without CUDA is an error."""
     if device in ("", "auto", None):
         return torch.device("cuda" if torch.cuda.is_available() else "cpu")
-    if device == "cuda" and not torch.cuda.is_available():
-        raise WeightsError("Deep-PE: device 'cuda' requested but CUDA is not available")
+    if str(device).startswith("cuda") and not torch.cuda.is_available():
+        raise RuntimeError("Deep-PE: device 'cuda' requested but CUDA is not available")
     return torch.device(device)
-
-
-def finite(x: float) -> bool:
-    return isinstance(x, (int, float)) and math.isfinite(x)

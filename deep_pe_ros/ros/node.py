@@ -322,9 +322,10 @@ class RegisterNode(Node):
         except ConfigError as e:
             return SetParametersResult(successful=False, reason=str(e))
         pipe = None
-        if any(getattr(cfg, f) != getattr(self._cfg, f) for f in ("evaluator", "weights", "device")):
+        # A new evaluator identity means new weights: build it here so a bad path is refused now.
+        if any(getattr(cfg, f) != getattr(self._cfg, f) for f in ("evaluator", "weights", "device", "preset")):
             try:
-                pipe = self._make_pipeline(cfg)   # loads weights now, so a bad path is refused
+                pipe = self._make_pipeline(cfg)
             except StartupError as e:
                 return SetParametersResult(successful=False, reason=str(e))
         self._candidate = (cfg, pipe)
@@ -398,11 +399,12 @@ class RegisterNode(Node):
     def _on_target(self, msg: PointCloud2) -> None:
         # In latest_target mode both target subscriptions deliver a cloud from a reliable
         # transient-local publisher; the second copy is skipped.
-        key = (msg.header.stamp.sec, msg.header.stamp.nanosec, msg.header.frame_id, msg.width,
-               msg.height, len(msg.data))
-        if key == self._last_target_key:
-            return
-        self._last_target_key = key
+        if self._latched_sub is not None:
+            key = (msg.header.stamp.sec, msg.header.stamp.nanosec, msg.header.frame_id, msg.width,
+                   msg.height, len(msg.data))
+            if key == self._last_target_key:
+                return
+            self._last_target_key = key
         self._stats["target_clouds"] += 1
         e = self._decode(msg, "target_cloud")
         with self._pairing_lock:
@@ -436,8 +438,12 @@ class RegisterNode(Node):
                 if self._next_pipe is not None:
                     self._pipe, self._run_cfg, self._next_pipe = self._next_pipe, self._cfg, None
                 if self._next_cfg is not None:
-                    self._pipe.config = self._run_cfg = self._next_cfg
-                    self._next_cfg = None
+                    cfg, self._next_cfg = self._next_cfg, None
+                    try:
+                        self._pipe.config = cfg
+                        self._run_cfg = cfg
+                    except Exception as err:  # keep registering with the previous parameters
+                        self.get_logger().error(f"parameters not applied: {err}")
                 pipe, cfg = self._pipe, self._run_cfg
             try:
                 self._process(pair, pipe, cfg)
@@ -539,7 +545,10 @@ def usage() -> str:
 
 
 def main(args: Optional[List[str]] = None) -> int:
-    """Console script ``register_node``: spin until Ctrl-C; exit 1 with one line if it cannot start."""
+    """Console script ``register_node``: spin until Ctrl-C; exit 1 with one line if it cannot start.
+
+    ``args`` is a full argv, program name first (default ``sys.argv``), as rclpy.init() expects.
+    """
     argv = list(sys.argv if args is None else args)
     user = argv[1:]
     if "--ros-args" in user:
