@@ -8,7 +8,7 @@ from .structures import Correspondences, Features
 
 
 def _knn(A: np.ndarray, B: np.ndarray, k: int, chunk: int = 4096):
-    """k smallest feature distances sqrt(2 − 2⟨a, b⟩) from each row of A to B (unit rows), blocked GEMM."""
+    """K smallest feature distances sqrt(2 − 2⟨a, b⟩) from each row of A to B (unit rows), blocked GEMM."""
     import torch
 
     k = min(k, len(B))

@@ -30,7 +30,8 @@ def _o3d_pair(f: Features):
 
 class RansacPeer:
     """Open3D FPFH + RANSAC as its registration tutorial runs it: mutual filter, distance 1.5 voxels,
-    edge-length 0.9 and distance checkers, 100 000 iterations, 0.999 confidence."""
+    edge-length 0.9 and distance checkers, 100 000 iterations, 0.999 confidence.
+    """
 
     name = "ransac"
 

@@ -64,7 +64,7 @@ def write_report(records: List[dict], opts, out: Path, machine: str, wall_s: flo
     for r in records:
         unavailable.update({k: v for k, v in r.get("unavailable", {}).items() if k not in methods})
     md = ["# deep-pe bench report", "",
-          f"Pairs: " + ", ".join(f"{s} {len(by_set[s])}" for s in sets) + f". δ = {opts.delta}. "
+          "Pairs: " + ", ".join(f"{s} {len(by_set[s])}" for s in sets) + f". δ = {opts.delta}. "
           f"Machine: {machine}. Wall time of this run: {wall_s:.0f} s.", ""]
 
     # --- realism / data ----------------------------------------------------------------------------------
