@@ -172,11 +172,14 @@ def _save_pair(pd: PairData, path: Path) -> None:
     tmp.replace(path)
 
 
-def _load_pair(path: Path) -> PairData:
+def _load_pair(path: Path, beta_voxels: Optional[float] = None) -> PairData:
+    """A cached pair; ``beta_voxels`` re-sets the correctness threshold β (not part of the cache)."""
     from .model.extractor import TwoLevel
 
     z = np.load(path, allow_pickle=False)
     meta = json.loads(str(z["meta"]))
+    if beta_voxels:
+        meta["beta"] = float(beta_voxels) * meta["voxel"]
     return PairData(src=TwoLevel(**{k: z[f"src_{k}"] for k in _TWO}),
                     tgt=TwoLevel(**{k: z[f"tgt_{k}"] for k in _TWO}),
                     **{k: z[k] for k in _ARR}, **meta)
@@ -316,7 +319,8 @@ def validation_poses(pd: PairData, index: int):
     return R, t, d, None
 
 
-def evaluate(model, pairs: Sequence[Path], device="cpu", chunk: int = 128, progress: bool = False) -> dict:
+def evaluate(model, pairs: Sequence[Path], device="cpu", chunk: int = 128, progress: bool = False,
+             beta_voxels: float = BETA_VOXELS) -> dict:
     """Validation metrics of a model over cached val pairs (eval mode, no gradients)."""
     import torch
     from tqdm import tqdm
@@ -325,7 +329,7 @@ def evaluate(model, pairs: Sequence[Path], device="cpu", chunk: int = 128, progr
     rr_hits = 0
     all_p, all_y = [], []
     for i, path in enumerate(tqdm(pairs, desc="validating", disable=not progress, leave=False, file=sys.stderr)):
-        pd = _load_pair(path)
+        pd = _load_pair(path, beta_voxels)
         R, t, d, cc = validation_poses(pd, i)
         if len(R) == 0:
             n += 1
@@ -380,12 +384,14 @@ def train(data_dir, val_dir, out, epochs: int = 20, resume=None, seed: int = 0, 
           progress: bool = True, ablation: str = "paa", lr: float = 1e-3, lr_min: float = 1e-5,
           n_pos: int = 10, n_neg: int = 10, device: str = "cpu", cache_dir=None, workers: int = 2,
           voxel: Optional[float] = None, threads: Optional[int] = None, max_steps_per_epoch: int = 0,
-          geo: bool = True, val_fraction: float = 0.1, arch: Optional[dict] = None, log=None) -> dict:
+          geo: bool = True, val_fraction: float = 0.1, arch: Optional[dict] = None,
+          beta_voxels: float = BETA_VOXELS, log=None) -> dict:
     """Train Deep-PE; returns {"out", "checkpoint", "history", "best"}. See the module docstring.
 
     ``val_dir=None`` holds out ``val_fraction`` of the training pairs. ``max_steps_per_epoch`` > 0
     caps an epoch (quick experiments). ``ablation="nn_residual"`` replaces PAA by the nearest
     neighbour's feature residual (paper Tables E/F). ``arch`` overrides other Arch fields (d, k, ...).
+    ``beta_voxels``: a pose is correct when d(x) < beta_voxels·voxel (4 → 0.2 m indoor, 1.2 m outdoor).
     """
     import torch
 
@@ -445,7 +451,7 @@ def train(data_dir, val_dir, out, epochs: int = 20, resume=None, seed: int = 0, 
     meta_base = {"data": str(data_dir), "val": str(val_dir) if val_dir else None, "pairs": len(train_c),
                  "val_pairs": len(val_c), "seed": seed, "loss": loss, "lr": lr, "lr_min": lr_min,
                  "epochs": epochs, "n_pos": n_pos, "n_neg": n_neg, "torch": torch.__version__,
-                 "beta_voxels": BETA_VOXELS, "tau_voxels": TAU_VOXELS}
+                 "beta_voxels": beta_voxels, "tau_voxels": TAU_VOXELS}
     from tqdm import tqdm
 
     for epoch in range(start_epoch, epochs):
@@ -458,7 +464,7 @@ def train(data_dir, val_dir, out, epochs: int = 20, resume=None, seed: int = 0, 
             step = epoch * steps_per_epoch + j
             for g in opt.param_groups:
                 g["lr"] = lr_at(step, total, lr, lr_min, warmup)
-            pd = _load_pair(train_c[pi])
+            pd = _load_pair(train_c[pi], beta_voxels)
             rng = np.random.default_rng([seed, epoch, j])
             R, t, d, y = sample_poses(pd, rng, n_pos, n_neg)
             geom = model.geometry(pd.src, pd.tgt, pd.t, arch.k, dev, knn="kdtree")
@@ -475,13 +481,16 @@ def train(data_dir, val_dir, out, epochs: int = 20, resume=None, seed: int = 0, 
                 bar.set_postfix(loss=f"{np.mean(losses[-50:]):.4f}")
         bar.close()
         train_time = time.perf_counter() - t_ep
-        metrics = evaluate(model, val_c, dev, progress=progress) if val_c else {"recall": 0.0, "auc": float("nan")}
+        metrics = {"recall": 0.0, "auc": float("nan")}
+        if val_c:
+            metrics = evaluate(model, val_c, dev, progress=progress, beta_voxels=beta_voxels)
         rec = {"epoch": epoch + 1, "loss": float(np.mean(losses)), "train_s": round(train_time, 1),
                "step_ms": round(1e3 * train_time / max(1, len(order)), 1), **metrics}
         history.append(rec)
-        log("epoch {epoch}: loss {loss:.4f}, val recall {recall:.3f} (CC {cc:.3f}, oracle {orc:.3f}), "
-            "AUC {auc:.3f}, acc {acc:.3f}, {ms} ms/step".format(
+        log("epoch {epoch}: loss {loss:.4f}, val recall {recall:.3f} (RRE/RTE {rr:.3f}; CC {cc:.3f}, "
+            "oracle {orc:.3f}), AUC {auc:.3f}, acc {acc:.3f}, {ms} ms/step".format(
                 epoch=epoch + 1, loss=rec["loss"], recall=metrics.get("recall", float("nan")),
+                rr=metrics.get("rr", float("nan")),
                 cc=metrics.get("cc_recall", float("nan")), orc=metrics.get("oracle", float("nan")),
                 auc=metrics.get("auc", float("nan")), acc=metrics.get("accuracy", float("nan")),
                 ms=rec["step_ms"]))
@@ -528,6 +537,8 @@ def add_cli(subparsers) -> argparse.ArgumentParser:
     p.add_argument("--workers", type=int, default=2, help="processes for preparing pairs")
     p.add_argument("--voxel", type=float, default=None, help="override the preset voxel size")
     p.add_argument("--threads", type=int, default=None, help="torch CPU threads")
+    p.add_argument("--beta-voxels", type=float, default=BETA_VOXELS,
+                   help="a pose is correct when the GT-correspondence RMSE < this many voxels (4)")
     p.add_argument("--no-progress", action="store_true")
     p.set_defaults(func=run_cli)
     return p
@@ -537,7 +548,7 @@ def run_cli(args) -> int:
     res = train(args.data, args.val, args.out, epochs=args.epochs, resume=args.resume, seed=args.seed,
                 loss=args.loss, progress=not args.no_progress, ablation=args.ablation, lr=args.lr,
                 device=args.device, cache_dir=args.cache, workers=args.workers, voxel=args.voxel,
-                threads=args.threads)
+                threads=args.threads, beta_voxels=args.beta_voxels)
     best = res["best"] or {}
     print(f"wrote {res['out']} (best epoch {best.get('epoch')}, val recall {best.get('recall', float('nan')):.3f})")
     return 0

@@ -21,6 +21,15 @@ from deep_pe_ros.structures import Candidates, Scores
 T_NEAR = 0.2
 
 
+@pytest.fixture(autouse=True)
+def _one_thread():
+    """Small tensors: a second intra-op thread only adds contention (badly so on a shared 2-core box)."""
+    n = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(n)
+
+
 def small_arch(**kw) -> Arch:
     base = dict(d=32, heads=4, k=8, coarse_points=40, fine_points=300)
     base.update(kw)
@@ -194,12 +203,13 @@ def test_isolated_max_fallback_is_exact():
     geom = net.geometry(random_two_level(rng), random_two_level(rng), T_NEAR, arch.k)
     with torch.no_grad():
         code = net.encode(geom)[0]
-    iso = torch.from_numpy(rng.uniform(size=(9, 40)) < 0.9)
+    iso = torch.from_numpy(rng.uniform(size=(12, 40)) < 0.9)
     iso[0] = False
     iso[1] = True
+    iso[2:5] = torch.from_numpy(rng.uniform(size=(3, 40)) < 0.1)      # high overlap: few isolated points
     dense = torch.where(iso[:, :, None], code.neg[None], torch.tensor(float("-inf"))).amax(1)
-    for top in (1, 3, 40):
-        torch.testing.assert_close(DeepPENet._isolated_max(code, iso, top=top), dense)
+    for rounds in ((1,), (1, 3), (2, 5, 11), (8, 32, 128), (64,)):
+        torch.testing.assert_close(DeepPENet._isolated_max(code, iso, rounds=rounds), dense)
 
 
 def test_neighbours_beyond_t_contribute_nothing():

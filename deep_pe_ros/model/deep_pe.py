@@ -50,6 +50,7 @@ class Arch:
     feature_kind: str = "fpfh_ms"
     coarse_voxel_factor: float = 2.0
     coarse_fpfh_factor: float = 10.0
+    fine_spacing_factor: float = 1.5
     mixer: str = "paa"          # "paa" or "nn_residual" (ablation: nearest neighbour's feature − own)
     geo: bool = True            # distance / normal terms (module docstring)
     hidden: tuple = (64, 16)    # PCP MLP widths after d
@@ -81,7 +82,7 @@ class Arch:
 
     def extractor(self) -> FPFHExtractor:
         return FPFHExtractor(self.coarse_points, self.fine_points, self.feature_kind,
-                             self.coarse_voxel_factor, self.coarse_fpfh_factor)
+                             self.coarse_voxel_factor, self.coarse_fpfh_factor, self.fine_spacing_factor)
 
 
 class RadiusKNN:
@@ -94,7 +95,7 @@ class RadiusKNN:
     """
 
     SUB = 2                 # cells per radius
-    DENSE_MAX = 1 << 23     # largest grid (cells) that gets a dense lookup table (64 MB of int64)
+    DENSE_MAX = 1 << 23     # largest grid (cells) that gets a dense lookup table (32 MB of int32)
 
     def __init__(self, points: Tensor, radius: float, k: int):
         self.r = float(radius)
@@ -119,8 +120,8 @@ class RadiusKNN:
         keep = (gap * gap).sum(-1) <= self.r * self.r                    # cell box within r of the point
         pid = torch.arange(self.m, device=dev)[:, None].expand(-1, off.shape[1])[keep]
         key = self._key(cand[keep])
-        order = torch.argsort(key * (self.m + 1) + pid)
-        key, self.pid = key[order], pid[order]
+        key, order = torch.sort(key, stable=True)                        # points stay ascending per cell
+        self.pid = pid[order]
         self.keys, self.counts = torch.unique_consecutive(key, return_counts=True)
         self.start = torch.cumsum(self.counts, 0) - self.counts
         self.xyz = pts[self.pid].contiguous()
@@ -128,8 +129,8 @@ class RadiusKNN:
         self.lut = None
         ncell = int(self.dims.prod())
         if ncell <= self.DENSE_MAX:
-            self.lut = torch.full((ncell,), -1, dtype=torch.long, device=dev)
-            self.lut[self.keys] = torch.arange(len(self.keys), device=dev)
+            self.lut = torch.full((ncell,), -1, dtype=torch.int32, device=dev)
+            self.lut[self.keys] = torch.arange(len(self.keys), dtype=torch.int32, device=dev)
 
     def _key(self, c: Tensor) -> Tensor:
         return (c[..., 0] * self.dims[1] + c[..., 1]) * self.dims[2] + c[..., 2]
@@ -149,7 +150,7 @@ class RadiusKNN:
         if self.lut is not None:
             slot = _take(self.lut, torch.where(inside, self._key(c), torch.zeros_like(c[:, 0])))
             hq = torch.nonzero(inside & (slot >= 0)).squeeze(1)
-            ph = _take(slot, hq)
+            ph = _take(slot, hq).long()
         else:
             key = torch.where(inside, self._key(c), torch.full_like(c[:, 0], -1))
             pos = torch.searchsorted(self.keys, key).clamp(max=len(self.keys) - 1)
@@ -250,6 +251,13 @@ class SideCode:
 def _take(a: Tensor, idx: Tensor) -> Tensor:
     """``a[idx]`` along dim 0; index_select is several times faster than advanced indexing on CPU."""
     return a.index_select(0, idx)
+
+
+def _index_amax(out: Tensor, index: Tensor, src: Tensor) -> Tensor:
+    """``out`` with row index[i] raised to max(out, src[i]) channel-wise (differentiable)."""
+    with warnings.catch_warnings():     # "index_reduce() is in beta": it is exactly what we need
+        warnings.simplefilter("ignore", UserWarning)
+        return out.index_reduce(0, index, src, "amax", include_self=True)
 
 
 def _segment_sum(values: Tensor, rows: Tensor, n: int) -> Tensor:
@@ -400,30 +408,44 @@ class DeepPENet(nn.Module):
         psw = _take(torch.cat(w_list), inv).t().contiguous()                                    # (H, total)
         res = torch.cat([F.embedding_bag(idx, code.values[h], offsets, mode="sum", per_sample_weights=psw[h])
                          for h in range(H)], 1)
-        with warnings.catch_warnings():     # "index_reduce() is in beta": it is exactly what we need
-            warnings.simplefilter("ignore", UserWarning)
-            return G.index_reduce(0, ne // Nc, res, "amax", include_self=True)
+        return _index_amax(G, ne // Nc, res)
 
     @staticmethod
-    def _isolated_max(code: SideCode, isolated: Tensor, top: int = 16) -> Tensor:
+    def _isolated_max(code: SideCode, isolated: Tensor, rounds=(8, 32, 128)) -> Tensor:
         """Per pose, the channel-wise max of −F over its isolated points (−inf where none), (B, d).
 
-        −F is sorted per channel once per pair, so the max is the first isolated entry of the order:
-        only the top ``top`` entries are looked at, and only poses where none of them is isolated in
-        some channel (very high overlap) fall back to the dense masked max.
+        Training (few poses): a dense masked max. Inference: poses with few isolated points (high
+        overlap) reduce over just those points; for the others, −F is sorted per channel once per pair,
+        so the max is the first isolated entry in that order — the first ``rounds[0]`` entries settle
+        almost every channel, and only unsettled ones are searched deeper.
         """
         ninf = code.neg.new_tensor(float("-inf"))
-        if code.neg_sorted is None:         # training: few poses, the dense masked max is cheap
+        if code.neg_sorted is None:
             return torch.where(isolated[:, :, None], code.neg[None], ninf).amax(1)
-        T = min(top, code.neg_sorted.shape[0])
-        B, d = isolated.shape[0], code.neg.shape[1]
+        nc, d = code.neg_sorted.shape
+        B = isolated.shape[0]
+        few = isolated.sum(1) * 4 < nc                                             # < 25 % isolated
+        T = min(rounds[0], nc)
         hit = _take(isolated.t(), code.neg_order[:T].reshape(-1)).view(T, d, B)     # (T, d, B)
         out = torch.where(hit, code.neg_sorted[:T, :, None], ninf).amax(0).t()      # sorted: max = first
-        need = (~hit.any(0).t()) & isolated.any(1, keepdim=True)
-        if bool(need.any()):
-            b = torch.nonzero(need.any(1)).squeeze(1)
-            exact = torch.where(_take(isolated, b)[:, :, None], code.neg[None], ninf).amax(1)
-            out = out.index_put((b,), torch.where(_take(need, b), exact, _take(out, b)))
+        if bool(few.any()):
+            bi = torch.nonzero(isolated & few[:, None])                              # (m, 2): pose, point
+            direct = _index_amax(out.new_full((B, d), float("-inf")), bi[:, 0], _take(code.neg, bi[:, 1]))
+            out = torch.where(few[:, None], direct, out)
+        todo = torch.nonzero((~hit.any(0).t()) & (isolated.any(1) & ~few)[:, None])  # (u, 2): pose, channel
+        lo = T
+        for hi in list(rounds[1:]) + [nc]:
+            if len(todo) == 0 or lo >= nc:
+                break
+            hi = min(hi, nc)
+            b, c = todo[:, 0], todo[:, 1]
+            flat = (torch.arange(lo, hi, device=c.device)[:, None] * d + c).reshape(-1)   # (j·u,) entries
+            pts = _take(code.neg_order.reshape(-1), flat).view(hi - lo, -1)
+            h = _take(isolated.reshape(-1), (b * nc + pts).reshape(-1)).view(hi - lo, -1)
+            val = torch.where(h, _take(code.neg_sorted.reshape(-1), flat).view(hi - lo, -1), ninf).amax(0)
+            out = out.index_put((b, c), val)
+            todo = _take(todo, torch.nonzero(~h.any(0)).squeeze(1))
+            lo = hi
         return out
 
     def forward(self, geom: PairGeometry, code, R: Tensor, t: Tensor) -> Tensor:
@@ -454,8 +476,8 @@ class DeepPENet(nn.Module):
             dev = geom.s2t.cxyz.device
             R = torch.as_tensor(np.asarray(R, np.float32), device=dev).reshape(-1, 3, 3)
             t = torch.as_tensor(np.asarray(t, np.float32), device=dev).reshape(-1, 3)
-            if code is None:
-                code = self.encode(geom)
+            if code is None or code[0].neg_sorted is None:    # none, or made with gradients on: the
+                code = self.encode(geom)                        # fast inference tables are missing
             out = [torch.sigmoid(self(geom, code, R[i:i + chunk], t[i:i + chunk]))
                    for i in range(0, len(R), max(1, int(chunk)))]
             return torch.cat(out).cpu().numpy() if out else np.zeros(0, np.float32)

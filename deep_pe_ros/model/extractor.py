@@ -5,7 +5,9 @@ them from geometry alone (FPFH at two scales), behind a small interface (``extra
 :class:`TwoLevel` per cloud) so a learned backbone can replace it without touching the network.
 
 * fine level  P̃/Q̃: the pipeline's keypoints (voxel v, normals oriented to the sensor, unit FPFH at 5v),
-  thinned by farthest-point sampling to at most ``fine_points`` so the spacing stays even;
+  thinned by farthest-point sampling to a spacing of ``fine_spacing_factor``·v (1.5v), at most
+  ``fine_points``: an even density whatever the cloud's size, so "how many neighbours within t" means
+  the same on every pair, and ~6 rather than ~12 neighbours per query keeps scoring fast;
 * coarse level P̂/Q̂: the keypoints re-sampled on a ``coarse_voxel_factor``·v grid, normals at twice that
   spacing, FPFH with a ``coarse_fpfh_factor``·v radius (a wider context), then FPS to ``coarse_points``.
   With ``kind="fpfh_ms"`` each coarse point also carries the fine FPFH of its nearest keypoint, so the
@@ -46,14 +48,18 @@ class Extractor(Protocol):
     def extract(self, ctx) -> Tuple[TwoLevel, TwoLevel]: ...
 
 
-def farthest_point_sample(xyz: np.ndarray, n: int) -> np.ndarray:
-    """Indices of ``n`` farthest-point samples (all points, in order, if there are not more than ``n``).
+def farthest_point_sample(xyz: np.ndarray, n: int, min_dist: float = 0.0) -> np.ndarray:
+    """Indices of up to ``n`` farthest-point samples, stopping early once every point lies within
+    ``min_dist`` of a sample (so the level has an even spacing of about ``min_dist`` where it can).
 
-    Starts at the point nearest the centroid so the result does not depend on the point order's first row.
+    Starts at the point nearest the centroid so the result does not depend on the order of the points.
     """
     m = len(xyz)
-    if m <= n:
+    if m <= n and min_dist <= 0:
         return np.arange(m, dtype=np.int64)
+    if m == 0:
+        return np.zeros(0, dtype=np.int64)
+    n = min(n, m)
     x = np.asarray(xyz, dtype=np.float32)
     px, py, pz = (np.ascontiguousarray(x[:, i]) for i in range(3))
     out = np.empty(n, dtype=np.int64)
@@ -61,6 +67,7 @@ def farthest_point_sample(xyz: np.ndarray, n: int) -> np.ndarray:
     dist = np.full(m, np.inf, dtype=np.float32)
     a = np.empty(m, dtype=np.float32)
     b = np.empty(m, dtype=np.float32)
+    stop = float(min_dist) ** 2
     for i in range(n):      # in-place per-axis arithmetic: ~10x faster than the obvious broadcast
         out[i] = cur
         np.subtract(px, px[cur], out=a)
@@ -71,6 +78,8 @@ def farthest_point_sample(xyz: np.ndarray, n: int) -> np.ndarray:
             a += b
         np.minimum(dist, a, out=dist)
         cur = int(np.argmax(dist))
+        if dist[cur] < stop:
+            return out[:i + 1]
     return out
 
 
@@ -100,7 +109,8 @@ class FPFHExtractor:
     """Two-level FPFH features (see the module docstring); parameters are architecture hyper-params."""
 
     def __init__(self, coarse_points: int = 256, fine_points: int = 2048, kind: str = "fpfh_ms",
-                 coarse_voxel_factor: float = 2.0, coarse_fpfh_factor: float = 10.0):
+                 coarse_voxel_factor: float = 2.0, coarse_fpfh_factor: float = 10.0,
+                 fine_spacing_factor: float = 1.5):
         if kind not in KINDS:
             raise ValueError(f"feature kind must be one of {', '.join(KINDS)}, not {kind!r}")
         self.coarse_points = int(coarse_points)
@@ -108,16 +118,17 @@ class FPFHExtractor:
         self.kind = kind
         self.coarse_voxel_factor = float(coarse_voxel_factor)
         self.coarse_fpfh_factor = float(coarse_fpfh_factor)
+        self.fine_spacing_factor = float(fine_spacing_factor)
         self.coarse_dim = 66 if kind == "fpfh_ms" else 33
         self.fine_dim = 33
         self.key = (f"deep_pe/two_level/{kind}/{self.coarse_points}/{self.fine_points}/"
-                    f"{self.coarse_voxel_factor}/{self.coarse_fpfh_factor}")
+                    f"{self.coarse_voxel_factor}/{self.coarse_fpfh_factor}/{self.fine_spacing_factor}")
 
     def describe(self, xyz: np.ndarray, normals: np.ndarray, fpfh: np.ndarray, voxel: float,
                  viewpoint: Optional[Sequence[float]] = (0.0, 0.0, 0.0)) -> TwoLevel:
         """Both levels of one cloud from its keypoints (voxel ``voxel``), normals and fine FPFH."""
         xyz = np.asarray(xyz, dtype=np.float32)
-        fine = farthest_point_sample(xyz, self.fine_points)
+        fine = farthest_point_sample(xyz, self.fine_points, self.fine_spacing_factor * voxel)
         cv = self.coarse_voxel_factor * voxel
         cxyz = _voxel_down(xyz, cv) if len(xyz) else xyz
         if len(cxyz) >= 3:
