@@ -3,7 +3,9 @@
 A thin adapter: clouds are decoded and paired in the executor's callbacks, registration runs in one
 worker thread (so parameter services and subscriptions stay responsive), and each pair's result goes
 out as a TransformStamped, a confidence and a failure flag stamped with the source cloud's stamp.
-See docs/node.md for topics, parameters, QoS and the confidence definition.
+An optional ``~/hypothesis`` (e.g. a SLAM loop-closure guess) joins its pair's candidates and gets its
+own score on ``~/hypothesis_confidence``. See docs/node.md for topics, parameters, QoS and the
+confidence definition, docs/replay.md for the loop-closure recipe.
 """
 
 from __future__ import annotations
@@ -28,7 +30,7 @@ from sensor_msgs.msg import PointCloud2
 from std_msgs.msg import Bool, Float32
 
 from deep_pe_ros.config import ConfigError
-from deep_pe_ros.geometry import matrix_to_quaternion, transform_points
+from deep_pe_ros.geometry import matrix_to_quaternion, quaternion_to_matrix, transform_points
 from deep_pe_ros.ros import params as P
 from deep_pe_ros.ros.pointcloud2 import PointCloudError, read_xyz, to_pointcloud2
 from deep_pe_ros.structures import Cloud
@@ -41,9 +43,12 @@ Registers each source cloud against a target cloud (SC2-PCR candidates, picked b
 publishes the source->target transform, a confidence in [0, 1] and a failure flag.
 
 Subscribes:  source_cloud, target_cloud       sensor_msgs/PointCloud2 (remap them)
+             ~/hypothesis                     geometry_msgs/TransformStamped (optional pose guess;
+                                              header.stamp = its source cloud's stamp)
 Publishes:   ~/transform                      geometry_msgs/TransformStamped (target <- source)
              ~/confidence                     std_msgs/Float32
              ~/failure                        std_msgs/Bool
+             ~/hypothesis_confidence          std_msgs/Float32 (score of each ~/hypothesis)
              ~/aligned_cloud                  sensor_msgs/PointCloud2 (publish_aligned_cloud)
              /diagnostics                     diagnostic_msgs/DiagnosticArray (1 Hz)
 
@@ -172,6 +177,83 @@ def confidence_of(res) -> float:
     return float(np.clip(frac, 0.0, 1.0)) if np.isfinite(frac) else 0.0
 
 
+@dataclass
+class Hypothesis:
+    """An external pose guess (target <- source) for the pair whose source stamp it carries."""
+
+    stamp_ns: int
+    T: np.ndarray
+    frame: str = ""
+    child_frame: str = ""
+    received: float = field(default_factory=time.monotonic)
+
+
+class HypothesisBuffer:
+    """Hypotheses waiting for their pair: bounded (oldest evicted, counted), matched by stamp within slop.
+
+    A hypothesis may arrive before its clouds (it waits here) or after its pair was registered (the node
+    then finds the pair among the recent ones and verifies it on its own).
+    """
+
+    def __init__(self, keep: int = 10, slop_ns: int = 50_000_000):
+        self.keep, self.slop_ns = int(keep), int(slop_ns)
+        self.items: Deque[Hypothesis] = deque()
+        self.dropped = 0
+
+    def __len__(self) -> int:
+        return len(self.items)
+
+    def add(self, h: Hypothesis) -> None:
+        self.items.append(h)
+        while len(self.items) > self.keep:
+            self.items.popleft()
+            self.dropped += 1
+
+    def take(self, stamp_ns: int) -> Optional[Hypothesis]:
+        """Remove and return the hypothesis closest to ``stamp_ns`` (within slop; oldest on ties)."""
+        best = None
+        for h in self.items:
+            d = abs(h.stamp_ns - stamp_ns)
+            if d <= self.slop_ns and (best is None or d < abs(best.stamp_ns - stamp_ns)):
+                best = h
+        if best is not None:
+            self.items.remove(best)
+        return best
+
+
+def find_pair(pairs, stamp_ns: int, slop_ns: int) -> Optional[Pair]:
+    """The pair whose source stamp is closest to ``stamp_ns``, if within ``slop_ns`` (newest on ties)."""
+    best = None
+    for p in reversed(pairs):
+        d = abs(p.source.stamp_ns - stamp_ns)
+        if d <= slop_ns and (best is None or d < abs(best.source.stamp_ns - stamp_ns)):
+            best = p
+    return best
+
+
+def hypothesis_confidence(res) -> float:
+    """Published ~/hypothesis_confidence: the score of the external hypothesis (the last candidate).
+
+    The evaluator's calibrated confidence of it when there is one (Deep-PE); otherwise a proxy on the
+    scale of ~/confidence's: the hypothesis's inlier fraction, i.e. the share of putative correspondences
+    within the inlier threshold under the (unrefined) hypothesis (``Result.cc`` of that candidate over
+    ``num_correspondences``). 0 when there is nothing to score.
+    """
+    cands = getattr(res, "candidates", None)
+    idx = (len(cands) - 1) if cands is not None else -1
+    if idx < 0:
+        return 0.0
+    conf = res.candidate_confidence(idx) if hasattr(res, "candidate_confidence") else None
+    if conf is not None and np.isfinite(conf):
+        return float(np.clip(conf, 0.0, 1.0))
+    n = int(getattr(res, "num_correspondences", 0) or 0)
+    cc = getattr(res, "cc", None)
+    if n <= 0 or cc is None or idx >= len(cc):
+        return 0.0
+    frac = float(cc[idx]) / n
+    return float(np.clip(frac, 0.0, 1.0)) if np.isfinite(frac) else 0.0
+
+
 class KeyedThrottle:
     """Per-kind rate limit for warnings: one line per kind of problem per period, with a skip count.
 
@@ -224,7 +306,15 @@ class RegisterNode(Node):
         self._pairer = Pairer(values["pairing"], int(values["sync_slop"] * 1e9))
         self._last_target_key = None
         self._stats = dict(source_clouds=0, target_clouds=0, malformed_clouds=0, pairs_formed=0,
-                           pairs_processed=0, pairs_dropped=0, pairs_failed=0)
+                           pairs_processed=0, pairs_dropped=0, pairs_failed=0, hypotheses_received=0,
+                           hypotheses_scored=0)
+        # Loop-closure hypotheses: waiting ones, recently registered pairs (for late hypotheses) and
+        # verification jobs of such late hypotheses; one lock so a hypothesis is never missed.
+        self._hyp_lock = threading.Lock()
+        self._hyps = HypothesisBuffer(10, int(values["sync_slop"] * 1e9))
+        self._recent: Deque[Pair] = deque(maxlen=4)
+        self._verify_jobs: Deque = deque()
+        self._verify_dropped = 0
         self._last: Dict[str, object] = {}
 
         live = QoSProfile(depth=5, history=HistoryPolicy.KEEP_LAST,
@@ -237,11 +327,15 @@ class RegisterNode(Node):
         self._latched_sub = None
         self.create_subscription(PointCloud2, "source_cloud", self._on_source, live)
         self.create_subscription(PointCloud2, "target_cloud", self._on_target, live)
+        self.create_subscription(TransformStamped, "~/hypothesis", self._on_hypothesis,
+                                 QoSProfile(depth=10, history=HistoryPolicy.KEEP_LAST,
+                                            reliability=ReliabilityPolicy.RELIABLE))
         self._update_latched_subscription(values["pairing"])
         self._pub_tf = self.create_publisher(TransformStamped, "~/transform", 10)
         self._pub_conf = self.create_publisher(Float32, "~/confidence", 10)
         self._pub_fail = self.create_publisher(Bool, "~/failure", 10)
         self._pub_aligned = self.create_publisher(PointCloud2, "~/aligned_cloud", 2)
+        self._pub_hyp = self.create_publisher(Float32, "~/hypothesis_confidence", 10)
         self._pub_diag = self.create_publisher(DiagnosticArray, "/diagnostics", 10)
         self.create_timer(1.0, self._publish_diagnostics)
 
@@ -348,6 +442,8 @@ class RegisterNode(Node):
             v = self._values()
             with self._pairing_lock:
                 self._pairer.reset(v["pairing"], int(v["sync_slop"] * 1e9))
+            with self._hyp_lock:
+                self._hyps.slop_ns = int(v["sync_slop"] * 1e9)
             self._update_latched_subscription(v["pairing"])
         self.get_logger().info("parameters set: " + ", ".join(f"{c.name}={c.value!r}" for c in changes))
 
@@ -412,12 +508,49 @@ class RegisterNode(Node):
         if pair is not None:
             self._dispatch(pair)
 
+    def _on_hypothesis(self, msg: TransformStamped) -> None:
+        """Buffer a hypothesis for its pair, or verify a pair already registered (a late hypothesis)."""
+        st = msg.header.stamp
+        stamp_ns = int(st.sec) * 1_000_000_000 + int(st.nanosec)
+        q = msg.transform.rotation
+        t = msg.transform.translation
+        quat = np.array([q.x, q.y, q.z, q.w], dtype=np.float64)
+        tr = np.array([t.x, t.y, t.z], dtype=np.float64)
+        if not (np.isfinite(quat).all() and np.isfinite(tr).all()) or np.linalg.norm(quat) < 1e-6:
+            self._warn("hypothesis", f"ignored hypothesis at stamp {stamp_ns * 1e-9:.3f}: non-finite "
+                       "translation or zero quaternion")
+            return
+        T = np.eye(4)
+        T[:3, :3] = quaternion_to_matrix(quat)
+        T[:3, 3] = tr
+        h = Hypothesis(stamp_ns, T, msg.header.frame_id, msg.child_frame_id)
+        with self._hyp_lock:
+            self._stats["hypotheses_received"] += 1
+            pair = find_pair(self._recent, stamp_ns, self._hyps.slop_ns)
+            if pair is None:
+                self._hyps.add(h)
+                return
+        self._queue_verify(pair, h)
+
+    def _queue_verify(self, pair: Pair, h: Hypothesis) -> None:
+        with self._cv:
+            self._verify_jobs.append((pair, h))
+            while len(self._verify_jobs) > 10:
+                self._verify_jobs.popleft()
+                self._verify_dropped += 1
+            self._cv.notify()
+
     def _dispatch(self, pair: Pair) -> None:
         """Queue a pair for the worker (one slot: a newer pair replaces a waiting one)."""
         self._stats["pairs_formed"] += 1
         bad = pair.source.error or pair.target.error
         if bad:
             self._publish_failure(pair, bad)
+            with self._hyp_lock:
+                h = self._hyps.take(pair.source.stamp_ns)
+                self._recent.append(pair)
+            if h is not None:
+                self._publish_hypothesis(0.0)
             return
         with self._cv:
             if self._slot is not None:
@@ -429,11 +562,15 @@ class RegisterNode(Node):
     def _work(self) -> None:
         while True:
             with self._cv:
-                while self._slot is None and not self._stop:
+                while self._slot is None and not self._verify_jobs and not self._stop:
                     self._cv.wait()
                 if self._stop:
                     return
-                pair, self._slot = self._slot, None
+                # A late hypothesis's verification goes first: a SLAM back end is waiting on it.
+                job = self._verify_jobs.popleft() if self._verify_jobs else None
+                pair = None
+                if job is None:
+                    pair, self._slot = self._slot, None
                 self._busy = True
                 if self._next_pipe is not None:
                     self._pipe, self._run_cfg, self._next_pipe = self._next_pipe, self._cfg, None
@@ -446,28 +583,44 @@ class RegisterNode(Node):
                         self.get_logger().error(f"parameters not applied: {err}")
                 pipe, cfg = self._pipe, self._run_cfg
             try:
-                self._process(pair, pipe, cfg)
+                if job is not None:
+                    self._verify(job[0], job[1], pipe)
+                else:
+                    self._process(pair, pipe, cfg)
+                    self._after_pair(pair, pipe)
             except Exception as err:  # the node must outlive any single pair
                 if self._stop:
                     return
                 reason = f"{type(err).__name__}: {err}".splitlines()[0]
                 self._warn("worker" + type(err).__name__, f"registration raised {reason}")
-                self._publish_failure(pair, reason)
+                if job is None:
+                    self._publish_failure(pair, reason)
             finally:
                 with self._cv:
                     self._busy = False
 
     def _process(self, pair: Pair, pipe, cfg) -> None:
         src, tgt = pair.source, pair.target
+        with self._hyp_lock:
+            hyp = self._hyps.take(src.stamp_ns)
+        if hyp is not None:
+            self._check_frames(pair, hyp)
         try:
             res = pipe.register(Cloud(points=src.points, frame=src.frame),
-                                Cloud(points=tgt.points, frame=tgt.frame))
+                                Cloud(points=tgt.points, frame=tgt.frame),
+                                hypotheses=None if hyp is None else hyp.T[None])
         except ValueError as err:
             reason = str(err).splitlines()[0] if str(err) else "cannot register"
             self._warn("register" + reason, f"pair at stamp {src.stamp_ns * 1e-9:.3f} not registered: "
                        f"{reason}")
             self._publish_failure(pair, reason)
+            if hyp is not None:
+                self._publish_hypothesis(0.0)
             return
+        except Exception:
+            if hyp is not None:
+                self._publish_hypothesis(0.0)
+            raise
         conf = confidence_of(res)
         failed = bool(res.failed) or conf < cfg.lambda_
         reason = res.reason or (f"confidence {conf:.3f} < lambda {cfg.lambda_:g}" if failed else "")
@@ -478,6 +631,8 @@ class RegisterNode(Node):
                 self._pub_aligned.publish(to_pointcloud2(moved, tgt.frame, src.header.stamp))
         self._pub_conf.publish(Float32(data=conf))
         self._pub_fail.publish(Bool(data=failed))
+        if hyp is not None:
+            self._publish_hypothesis(hypothesis_confidence(res))
         with self._cv:
             self._stats["pairs_processed"] += 1
             self._stats["pairs_failed"] += failed
@@ -486,6 +641,43 @@ class RegisterNode(Node):
                               correspondences=int(res.num_correspondences or 0))
         if failed:
             self._warn("failed", f"pair at stamp {src.stamp_ns * 1e-9:.3f} failed: {reason}")
+
+    def _after_pair(self, pair: Pair, pipe) -> None:
+        """Remember the pair for late hypotheses; verify one that came in while it was registered."""
+        with self._hyp_lock:
+            self._recent.append(pair)
+            late = self._hyps.take(pair.source.stamp_ns)
+        if late is not None:
+            self._verify(pair, late, pipe)
+
+    def _verify(self, pair: Pair, hyp: Hypothesis, pipe) -> None:
+        """Score a hypothesis that arrived after its pair was registered; publishes only its score."""
+        if pair.source.error or pair.target.error:
+            self._publish_hypothesis(0.0)
+            return
+        self._check_frames(pair, hyp)
+        try:
+            res = pipe.register(Cloud(points=pair.source.points, frame=pair.source.frame),
+                                Cloud(points=pair.target.points, frame=pair.target.frame),
+                                hypotheses=hyp.T[None])
+        except Exception as err:
+            reason = f"{type(err).__name__}: {err}".splitlines()[0]
+            self._warn("verify" + type(err).__name__, f"hypothesis at stamp {hyp.stamp_ns * 1e-9:.3f} "
+                       f"not scored: {reason}")
+            self._publish_hypothesis(0.0)
+            return
+        self._publish_hypothesis(hypothesis_confidence(res))
+
+    def _check_frames(self, pair: Pair, hyp: Hypothesis) -> None:
+        if (hyp.frame and hyp.frame != pair.target.frame) or (hyp.child_frame and hyp.child_frame != pair.source.frame):
+            self._warn("hypothesis frames", f"hypothesis {hyp.frame!r} <- {hyp.child_frame!r} at stamp "
+                       f"{hyp.stamp_ns * 1e-9:.3f} names other frames than its pair ({pair.target.frame!r} <- "
+                       f"{pair.source.frame!r}); used as given")
+
+    def _publish_hypothesis(self, value: float) -> None:
+        self._pub_hyp.publish(Float32(data=float(value)))
+        with self._cv:
+            self._stats["hypotheses_scored"] += 1
 
     def _publish_failure(self, pair: Pair, reason: str) -> None:
         self._pub_conf.publish(Float32(data=0.0))
@@ -513,8 +705,12 @@ class RegisterNode(Node):
         with self._cv:
             stats, last = dict(self._stats), dict(self._last)
             queued, busy = self._slot is not None, self._busy
+            stats["hypotheses_dropped"] = self._verify_dropped
         with self._pairing_lock:
             stats["clouds_unpaired"] = self._pairer.unpaired
+        with self._hyp_lock:
+            stats["hypotheses_waiting"] = len(self._hyps)
+            stats["hypotheses_dropped"] += self._hyps.dropped
         st = DiagnosticStatus(name=f"{self.get_name()}: registration", hardware_id="")
         st.level = DiagnosticStatus.WARN if last.get("failed") else DiagnosticStatus.OK
         st.message = ("last pair failed: " + str(last.get("reason", ""))) if last.get("failed") else (
