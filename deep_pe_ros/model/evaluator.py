@@ -50,7 +50,7 @@ class DeepPEEvaluator(Evaluator):
         src, tgt = self.extractor.extract(ctx)
         t1 = time.perf_counter()
         with torch.no_grad():
-            geom = self.model.geometry(src, tgt, ctx.config.t, self.arch.k, self.device)
+            geom = self.model.geometry(src, tgt, ctx.config.t, ctx.config.k, self.device)  # k, t: tunable
             code = self.model.encode(geom)
         ctx.cache[key] = (geom, code)
         self.timings_ms["extract"] = (t1 - t0) * 1e3
