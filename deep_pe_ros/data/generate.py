@@ -23,8 +23,9 @@ SPLITS = {"train": 0, "val": 1_000_000, "test": 2_000_000}
 SPLIT_SIZE = 1_000_000
 _KIND_ID = {"indoor": 1, "outdoor": 2}
 FORMAT = "deep_pe_ros.data/1"
-OVERLAP_DEFINITION = ("fraction of source points (voxel-downsampled at `voxel`) within 1.5*voxel of a "
-                      "voxel-downsampled target point after applying T (source -> target direction)")
+OVERLAP_DEFINITION = ("max over both directions of the fraction of one cloud's points (voxel-downsampled at "
+                      "`voxel`) within 1.5*voxel of a voxel-downsampled point of the other, under T; the "
+                      "directed values are in each entry as overlap_src_tgt / overlap_tgt_src")
 
 
 def split_range(split: str) -> range:

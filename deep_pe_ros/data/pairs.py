@@ -1,14 +1,15 @@
 """Fragments, scans and pairs: what the sensors see, how much two views share, which pairs to keep.
 
 Overlap convention (documented in docs/data.md): both clouds are voxel-downsampled at the registration
-voxel; overlap = fraction of *source* voxels whose centre lies within 1.5 voxel of a target voxel centre
-after mapping the source by the ground-truth T (source → target, as in Predator's 3DLoMatch script).
+voxel; the directed overlap a→b is the fraction of a's voxel centres within 1.5 voxel of one of b's after
+mapping both into one frame with the ground truth; a pair's overlap is the larger of its two directed
+overlaps. The maximum keeps a small fragment that lies wholly inside a big one out of the low-overlap bin
+(its src→tgt share may be small, but all of it is shared), so "lo" means little is shared either way.
 """
 
 from __future__ import annotations
 
 from dataclasses import dataclass, field
-from typing import Optional
 
 import numpy as np
 from scipy.spatial import cKDTree
@@ -42,15 +43,14 @@ def transform(T: np.ndarray, pts: np.ndarray) -> np.ndarray:
 
 
 def overlap_ratio(src: np.ndarray, tgt: np.ndarray, T: np.ndarray, voxel: float,
-                  tgt_tree: Optional[cKDTree] = None) -> float:
-    """Fraction of voxelised source points within 1.5 voxel of the voxelised target under T."""
-    s = voxel_down(np.asarray(src, np.float64), voxel)
-    if len(s) == 0:
+                  symmetric: bool = True) -> float:
+    """Pair overlap under T: max of both directed overlaps (``symmetric``) or the src→tgt one alone."""
+    s = transform(np.asarray(T, np.float64), voxel_down(np.asarray(src, np.float64), voxel))
+    t = voxel_down(np.asarray(tgt, np.float64), voxel)
+    if len(s) == 0 or len(t) == 0:
         return 0.0
-    if tgt_tree is None:
-        tgt_tree = cKDTree(voxel_down(np.asarray(tgt, np.float64), voxel))
-    d, _ = tgt_tree.query(transform(np.asarray(T, np.float64), s), k=1, distance_upper_bound=1.5 * voxel)
-    return float(np.isfinite(d).mean())
+    st = _overlap_world(s, cKDTree(t), voxel)
+    return max(st, _overlap_world(t, cKDTree(s), voxel)) if symmetric else st
 
 
 def _overlap_world(a_world: np.ndarray, tree_b: cKDTree, voxel: float) -> float:
@@ -63,6 +63,21 @@ def _cap(points: np.ndarray, n_max: int, rng: np.random.Generator) -> np.ndarray
         return points
     idx = np.sort(rng.choice(len(points), size=n_max, replace=False))
     return points[idx]
+
+
+def _spread_order(values: np.ndarray, lo: float, hi: float, rng: np.random.Generator, bins: int = 7) -> np.ndarray:
+    """A random order of candidates that favours rare overlap values, so a bin's overlaps spread evenly.
+
+    Neighbouring fragments overlap by 70-95 %, so plain random picks would crowd the top of every bin;
+    weighting each candidate by 1 / (its histogram count) and drawing keys u^(1/w) (weighted sampling
+    without replacement) flattens the distribution over [lo, hi].
+    """
+    if len(values) == 0:
+        return np.zeros(0, np.int64)
+    k = np.clip(((values - lo) / max(hi - lo, 1e-9) * bins).astype(int), 0, bins - 1)
+    w = 1.0 / np.bincount(k, minlength=bins)[k]
+    keys = rng.random(len(values)) ** (1.0 / w)
+    return np.argsort(-keys, kind="stable")
 
 
 def relative(T_a_world: np.ndarray, T_b_world: np.ndarray) -> np.ndarray:
@@ -84,8 +99,8 @@ class IndoorParams:
     turns: float = 1.5               # loops walked per room
     fragment_voxel: float = 0.02     # pre-downsampling of the fused fragment
     max_points: int = 40000
-    pose_jitter_deg: float = 0.4     # per-view pose error of the fusion (rotation, deg)
-    pose_jitter_m: float = 0.01      # ... (translation, m)
+    pose_jitter_deg: float = 0.3     # per-view pose error of the fusion (rotation, deg)
+    pose_jitter_m: float = 0.008     # ... (translation, m)
     clutter: float = 1.0
     pairs_per_scene: int = 4
 
@@ -160,9 +175,10 @@ def indoor_scene_pairs(scene_seed: int, rng: np.random.Generator, lo: float, hi:
         for j in range(K):
             if i != j:
                 ov[i, j] = _overlap_world(worlds[i], trees[j], voxel)
-    cand = [(i, j) for i in range(K) for j in range(K) if i != j and lo <= ov[i, j] <= hi
+    pair_ov = np.maximum(ov, ov.T)
+    cand = [(i, j) for i in range(K) for j in range(K) if i != j and lo <= pair_ov[i, j] <= hi
             and len(frags[i][0]) >= 500 and len(frags[j][0]) >= 500]
-    order = rng.permutation(len(cand))
+    order = _spread_order(np.array([pair_ov[c] for c in cand]), lo, hi, rng)
     chosen, used = [], {}
     for k in order:  # spread pairs over fragments: each fragment in at most two chosen pairs
         i, j = cand[k]
@@ -177,9 +193,11 @@ def indoor_scene_pairs(scene_seed: int, rng: np.random.Generator, lo: float, hi:
     out = []
     for i, j in chosen:
         out.append({"src": frags[i][0], "tgt": frags[j][0], "T": relative(frags[i][1], frags[j][1]),
-                    "overlap": float(ov[i, j]), "kind": "indoor", "voxel": voxel, "sensor": sensor,
+                    "overlap": float(pair_ov[i, j]), "kind": "indoor", "voxel": voxel, "sensor": sensor,
                     "meta": {"scene_seed": int(scene_seed), "room_shape": room.shape, "src_fragment": int(i),
-                             "tgt_fragment": int(j), "fused_views": n_views}})
+                             "tgt_fragment": int(j), "fused_views": n_views,
+                             "overlap_src_tgt": round(float(ov[i, j]), 6),
+                             "overlap_tgt_src": round(float(ov[j, i]), 6)}})
     return out
 
 
@@ -227,12 +245,14 @@ def outdoor_scene_pairs(scene_seed: int, rng: np.random.Generator, lo: float, hi
         if np.linalg.norm(T[:3, 3]) < params.min_distance:
             continue
         sa, sb = scan(a), scan(b)
-        ov = _overlap_world(sa[1], sb[2], voxel)
+        ov_ab, ov_ba = _overlap_world(sa[1], sb[2], voxel), _overlap_world(sb[1], sa[2], voxel)
+        ov = max(ov_ab, ov_ba)
         if not (lo <= ov <= hi):
             continue
         used.add((a, b))
         out.append({"src": sa[0], "tgt": sb[0], "T": T, "overlap": ov, "kind": "outdoor", "voxel": voxel,
                     "sensor": lidar.sensor_dict(),
                     "meta": {"scene_seed": int(scene_seed), "src_station": float(stations[a]),
-                             "tgt_station": float(stations[b]), "distance": float(np.linalg.norm(T[:3, 3]))}})
+                             "tgt_station": float(stations[b]), "distance": float(np.linalg.norm(T[:3, 3])),
+                             "overlap_src_tgt": round(ov_ab, 6), "overlap_tgt_src": round(ov_ba, 6)}})
     return out
