@@ -24,7 +24,7 @@ $(STAMP): requirements.txt setup.py
 DEMO_PARAMS ?= --params-file launch_configs/indoor.yaml
 demo: setup
 	@export ROS_DOMAIN_ID=$${ROS_DOMAIN_ID:-42} ROS_AUTOMATIC_DISCOVERY_RANGE=LOCALHOST FASTDDS_BUILTIN_TRANSPORTS=SHM; \
-	$(PY) -m deep_pe_ros.ros.node --ros-args -p evaluator:=cc -p lambda:=0.065 & node=$$!; \
+	$(PY) -m deep_pe_ros.ros.node --ros-args $(DEMO_PARAMS) & node=$$!; \
 	$(PY) -m deep_pe_ros.ros.demo_publisher --pairs 10 --with-failure; rc=$$?; \
 	kill -INT $$node; wait $$node; exit $$rc
 

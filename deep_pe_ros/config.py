@@ -49,7 +49,7 @@ class Config:
     n_pow: int = 10
     refine_iters: int = 20
     # --- evaluation -----------------------------------------------------------------------------
-    evaluator: str = "cc"
+    evaluator: str = "deep_pe"
     delta: float = 0.4
     lambda_: float = 0.5
     k: int = 16

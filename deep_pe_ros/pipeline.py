@@ -100,7 +100,11 @@ def select(prep: Prepared, evaluator: Evaluator, config: Optional[Config] = None
     t0 = time.perf_counter()
     sl = shortlist(prep.cc, cfg, prep.num_hypotheses)
     sub = prep.candidates.subset(sl)
+    if hasattr(evaluator, "timings_ms"):
+        evaluator.timings_ms.clear()
     scores = evaluator.score(sub, ctx)
+    for stage, ms in getattr(evaluator, "timings_ms", {}).items():
+        timings[f"evaluation.{stage}"] = float(ms)    # e.g. Deep-PE's extract / encode / score
     order = np.lexsort((np.arange(len(sl)), -scores.score))     # ties → higher-CC (earlier) candidate
     pick = int(order[0])
     best = int(sl[pick])
@@ -132,9 +136,26 @@ def select(prep: Prepared, evaluator: Evaluator, config: Optional[Config] = None
 class Pipeline:
     """A configured registration: holds the evaluator (and its weights) across pairs."""
 
-    def __init__(self, config: Optional[Config] = None, evaluator: Optional[Evaluator] = None):
+    def __init__(self, config: Optional[Config] = None, evaluator: Optional[Evaluator] = None,
+                 warmup: bool = True):
         self._config = (config or preset("indoor")).validate()
         self._evaluator = evaluator or get_evaluator(self._config.evaluator, self._config)
+        if warmup:
+            self.warmup()
+
+    def warmup(self) -> None:
+        """Register a small synthetic pair once so torch/Open3D first-call costs land at start-up,
+        not on the first real pair (they are ~1–2 s)."""
+        v = self._config.voxel_size
+        rng = np.random.default_rng(0)
+        pts = rng.uniform(0.0, 20.0 * v, (3000, 3))
+        pts[:1000, 2] = 0.0                       # a floor and a wall give normals something to do
+        pts[1000:2000, 0] = 0.0
+        moved = pts @ np.array([[0.995, -0.0998, 0.0], [0.0998, 0.995, 0.0], [0.0, 0.0, 1.0]]).T + v
+        try:
+            select(prepare(pts, moved, self._config), self._evaluator, self._config)
+        except Exception:  # noqa: BLE001 - a warm-up must never stop a pipeline from starting
+            pass
 
     @property
     def config(self) -> Config:

@@ -7,6 +7,7 @@ embedded features, K/V projections and the query·key logit table — is compute
 
 from __future__ import annotations
 
+import contextlib
 import itertools
 import time
 from pathlib import Path
@@ -21,6 +22,25 @@ from .weights import WeightsError, default_weights_path, load_weights, resolve_d
 _TOKENS = itertools.count()
 
 
+@contextlib.contextmanager
+def _threads(n: int, device: torch.device):
+    """Run Deep-PE's many small CPU ops on ``n`` intra-op threads.
+
+    Its per-pose work is gathers and small matmuls where thread hand-offs cost more than they
+    save: measured on the 2-core box, scoring 200 candidates took 83 ms on one thread and ~2 s on
+    two while another process was busy. Restored afterwards so SC2-PCR's big GEMMs keep both cores.
+    """
+    if device.type != "cpu" or n <= 0:
+        yield
+        return
+    old = torch.get_num_threads()
+    torch.set_num_threads(n)
+    try:
+        yield
+    finally:
+        torch.set_num_threads(old)
+
+
 class DeepPEEvaluator(Evaluator):
     """``score`` returns sigmoid confidences (higher is better) as both score and confidence."""
 
@@ -28,8 +48,9 @@ class DeepPEEvaluator(Evaluator):
     has_confidence = True
 
     def __init__(self, config, weights: str | Path | None = None, device: str | None = None,
-                 chunk: int = 128):
+                 chunk: int = 128, threads: int = 1):
         super().__init__(config)
+        self.threads = int(threads)
         path = weights or getattr(config, "weights", "") or default_weights_path(config.preset)
         self.path = Path(path)
         self.device = resolve_device(device or config.device)
@@ -47,9 +68,10 @@ class DeepPEEvaluator(Evaluator):
         if hit is not None:
             return hit
         t0 = time.perf_counter()
-        src, tgt = self.extractor.extract(ctx)
+        with _threads(self.threads, self.device):
+            src, tgt = self.extractor.extract(ctx)
         t1 = time.perf_counter()
-        with torch.no_grad():
+        with torch.no_grad(), _threads(self.threads, self.device):
             geom = self.model.geometry(src, tgt, ctx.config.t, ctx.config.k, self.device)  # k, t: tunable
             code = self.model.encode(geom)
         ctx.cache[key] = (geom, code)
@@ -62,7 +84,8 @@ class DeepPEEvaluator(Evaluator):
             return Scores(score=np.zeros(0), confidence=np.zeros(0))
         geom, code = self.prepare(ctx)
         t0 = time.perf_counter()
-        conf = self.model.predict(geom, candidates.R, candidates.t, self.chunk, code).astype(np.float64)
+        with _threads(self.threads, self.device):
+            conf = self.model.predict(geom, candidates.R, candidates.t, self.chunk, code).astype(np.float64)
         self.timings_ms["score"] = (time.perf_counter() - t0) * 1e3
         if not np.isfinite(conf).all():     # never hand NaN to the selector
             conf = np.nan_to_num(conf, nan=0.0)
