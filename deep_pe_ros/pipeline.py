@@ -145,7 +145,8 @@ class Pipeline:
 
     def warmup(self) -> None:
         """Register a small synthetic pair once so torch/Open3D first-call costs land at start-up,
-        not on the first real pair (they are ~1–2 s)."""
+        not on the first real pair (they are ~1–2 s).
+        """
         v = self._config.voxel_size
         rng = np.random.default_rng(0)
         pts = rng.uniform(0.0, 20.0 * v, (3000, 3))

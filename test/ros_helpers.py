@@ -23,7 +23,7 @@ from typing import Callable, Dict, List, Optional
 import numpy as np
 
 REPO = Path(__file__).resolve().parents[1]
-REAL_PAIR = Path(os.environ.get("DEEP_PE_REAL_PAIR", "/work/shared/data/real/3dmatch_demo.npz"))
+REAL_PAIR = Path(os.environ.get("DEEP_PE_REAL_PAIR", REPO.parent / "shared" / "data" / "real" / "3dmatch_demo.npz"))
 NODE = "register_node"
 
 _DOMAIN: Optional[int] = None

@@ -194,7 +194,7 @@ def test_unloadable_weights_exit_with_one_line(tmp_path):
 def real():
     pair = rh.load_real_pair()
     if pair is None:
-        pytest.skip("real pair /work/shared/data/real/3dmatch_demo.npz not present")
+        pytest.skip(f"real pair {rh.REAL_PAIR} not present (shared/data/real is absent)")
     return pair
 
 

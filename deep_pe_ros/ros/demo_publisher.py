@@ -1,6 +1,6 @@
 """demo_publisher: streams cloud pairs with known ground truth to register_node and scores its answers.
 
-Each pair is the shared real 3DMatch pair (when /work/shared/data/real/3dmatch_demo.npz or --data
+Each pair is the shared real 3DMatch pair (when ../shared/data/real/3dmatch_demo.npz or --data
 exists) or a built-in synthetic room, with the source moved by a random known rigid motion and cropped
 by a random plane. The target goes out (latched) on ``target_cloud``, then the source with the same
 stamp on ``source_cloud``, and the ground truth on ``~/ground_truth``. Unless --no-wait, the demo waits
@@ -21,7 +21,10 @@ import numpy as np
 
 from deep_pe_ros import geometry as G
 
-REAL_PAIR = Path(os.environ.get("DEEP_PE_REAL_PAIR", "/work/shared/data/real/3dmatch_demo.npz"))
+# In a source checkout the shared real pair lies beside the repository (../shared/data/real); an installed
+# package falls back to the built-in synthetic room. DEEP_PE_REAL_PAIR overrides both.
+REAL_PAIR = Path(os.environ.get("DEEP_PE_REAL_PAIR",
+                                Path(__file__).resolve().parents[2].parent / "shared/data/real/3dmatch_demo.npz"))
 
 
 # --------------------------------------------------------------------------------------------------
