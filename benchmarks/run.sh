@@ -6,3 +6,12 @@ $D data generate --kind indoor --split test --pairs 100 --seed 0 --bin hi --out 
 $D data generate --kind indoor --split test --pairs 100 --seed 10000 --bin lo --out datasets/test/indoor_lo
 $D data generate --kind outdoor --split test --pairs 50 --seed 0 --out datasets/test/outdoor
 $D bench --data datasets/test/indoor_hi datasets/test/indoor_lo datasets/test/outdoor --out benchmarks/main
+# Ablations (paper Tables E/F): three models trained with the same 3-epoch budget, then benchmarked side by side.
+T="$D train --data datasets/train --val datasets/val --epochs 3 --workers 1 --threads 1 --cache runs/cache --seed 0"
+$T --out runs/abl_weighted_paa_3ep.pt
+$T --out runs/abl_bce_paa_3ep.pt --loss bce
+$T --out runs/abl_weighted_nn_3ep.pt --ablation nn_residual
+$D bench --data datasets/test/indoor_hi datasets/test/indoor_lo --evaluators cc,deep_pe --peers "" \
+    --deltas 0.4 --lambdas 0.3,0.5,0.7 --extra-weights weighted_paa_3ep=runs/abl_weighted_paa_3ep.pt \
+    --extra-weights bce_paa_3ep=runs/abl_bce_paa_3ep.pt --extra-weights weighted_nn_residual_3ep=runs/abl_weighted_nn_3ep.pt \
+    --out benchmarks/ablation
