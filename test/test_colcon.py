@@ -51,6 +51,10 @@ def test_installed_layout(install):
     assert (install / "share" / "deep_pe_ros" / "package.xml").exists()
     for name in ("indoor.yaml", "outdoor.yaml", "register.launch.py"):
         assert (install / "share" / "deep_pe_ros" / "launch_configs" / name).exists(), name
+    # The shipped Deep-PE weights travel with the package: nothing is downloaded at run time.
+    site = next(install.glob("lib/python3*/site-packages"))
+    assert (site / "deep_pe_ros" / "weights" / "deep_pe_indoor.pt").stat().st_size > 100_000
+    assert (install / "share" / "deep_pe_ros" / "weights" / "deep_pe_indoor.pt").exists()
 
 
 @pytest.mark.parametrize("exe", ["register_node", "deep-pe", "demo_publisher"])
@@ -65,3 +69,21 @@ def test_installed_executables_start(install, exe, tmp_path):
     probe = subprocess.run([sys.executable, "-c", "import deep_pe_ros, sys; print(deep_pe_ros.__file__)"],
                            cwd=tmp_path, env=_env(install), capture_output=True, text=True, timeout=60)
     assert str(install) in probe.stdout, probe.stdout + probe.stderr
+
+
+def test_installed_cli_uses_shipped_weights(install, tmp_path, real_pair):
+    """The installed deep-pe registers with the default evaluator (Deep-PE) from the installed weights."""
+    import json
+
+    import numpy as np
+
+    np.save(tmp_path / "src.npy", real_pair["src"])
+    np.save(tmp_path / "tgt.npy", real_pair["tgt"])
+    np.savetxt(tmp_path / "T.txt", real_pair["T"])
+    exe = install / "lib" / "deep_pe_ros" / "deep-pe"
+    proc = subprocess.run([str(exe), "register", "src.npy", "tgt.npy", "--gt", "T.txt", "--json"], cwd=tmp_path,
+                          env=_env(install), capture_output=True, text=True, timeout=300)
+    assert proc.returncode == 0, proc.stderr
+    out = json.loads(proc.stdout)
+    assert out["evaluator"] == "deep_pe" and 0.0 <= out["confidence"] <= 1.0
+    assert out["success"] is True and out["failed"] is False
