@@ -105,7 +105,7 @@ class FSTCD(Evaluator):
 
     As in the reference, only the top ``fs_tcd_shortlist`` candidates by CC are scored, each after one
     IRLS step; the rest score −1 so the interface still returns one value per candidate. The refined
-    poses are exposed in ``refined`` so the pipeline can start the final refinement from them.
+    poses come back in ``Scores.refined`` so the pipeline starts the final refinement from them.
     Deviation (design note §9.8 leaves the choice open): the verification runs on the source keypoints
     of the capped correspondence set, not on every keypoint, which keeps it ~4× cheaper.
     """
@@ -122,9 +122,9 @@ class FSTCD(Evaluator):
             raise RuntimeError("fs_tcd needs the feature-neighbour table (match with k_rel > 0)")
         cc = correspondence_count(ctx.residuals(candidates), tau)
         order = np.argsort(-cc, kind="stable")[:cfg.fs_tcd_shortlist]
-        self.refined = candidates.T.copy()
+        refined = candidates.T.copy()
         for i in order:
-            self.refined[i] = refine(self.refined[i], corr.P, corr.Q, cfg.refine_threshold, iters=1)
+            refined[i] = refine(refined[i], corr.P, corr.Q, cfg.refine_threshold, iters=1)
         X = torch.as_tensor(corr.P, dtype=torch.float32)                               # N×3
         Yk = torch.as_tensor(ctx.target.xyz[corr.knn_idx[corr.src_idx]], dtype=torch.float32)  # N×K×3
         fd = torch.as_tensor(corr.knn_dist[corr.src_idx], dtype=torch.float32)       # N×K
@@ -133,7 +133,7 @@ class FSTCD(Evaluator):
         with torch.no_grad():
             for s in range(0, len(order), chunk):
                 idx = order[s:s + chunk]
-                T = torch.as_tensor(self.refined[idx], dtype=torch.float32)
+                T = torch.as_tensor(refined[idx], dtype=torch.float32)
                 Xw = X[None] @ T[:, :3, :3].transpose(1, 2) + T[:, None, :3, 3]          # B×N×3
                 e = torch.linalg.vector_norm(Xw[:, :, None, :] - Yk[None], dim=3)      # B×N×K
                 verified = e.amin(dim=2) <= tau
@@ -142,7 +142,7 @@ class FSTCD(Evaluator):
                     V = torch.nonzero(verified[b]).flatten()
                     Y = Yk[V, pick[b, V]]
                     out[i] = _largest_star(X[V], Y, cfg.fs_tcd_sigma)
-        return Scores(out)
+        return Scores(out, refined=refined)
 
 
 _REGISTRY: Dict[str, Callable[[Config], Evaluator]] = {

@@ -100,18 +100,15 @@ def select(prep: Prepared, evaluator: Evaluator, config: Optional[Config] = None
     t0 = time.perf_counter()
     sl = shortlist(prep.cc, cfg, prep.num_hypotheses)
     sub = prep.candidates.subset(sl)
-    if hasattr(evaluator, "timings_ms"):
-        evaluator.timings_ms.clear()
     scores = evaluator.score(sub, ctx)
-    for stage, ms in getattr(evaluator, "timings_ms", {}).items():
+    for stage, ms in scores.timings_ms.items():
         timings[f"evaluation.{stage}"] = float(ms)    # e.g. Deep-PE's extract / encode / score
     order = np.lexsort((np.arange(len(sl)), -scores.score))     # ties → higher-CC (earlier) candidate
     pick = int(order[0])
     best = int(sl[pick])
     timings["evaluation"] = _ms(t0)
     t0 = time.perf_counter()
-    start = getattr(evaluator, "refined", None)
-    T0 = start[pick] if start is not None else prep.candidates.T[best]
+    T0 = scores.refined[pick] if scores.refined is not None else prep.candidates.T[best]
     T = sc2pcr.refine(T0, ctx.corr.P, ctx.corr.Q, cfg.refine_threshold, cfg.refine_iters)
     r = np.linalg.norm(ctx.corr.P.astype(np.float64) @ T[:3, :3].T + T[:3, 3] - ctx.corr.Q, axis=1)
     inliers = int((r < cfg.inlier_threshold).sum())
@@ -197,9 +194,9 @@ class Pipeline:
 
 
 def register(source: CloudLike, target: CloudLike, config: Optional[Config] = None) -> Result:
-    """One-shot registration (builds the evaluator each call; keep a Pipeline for streams)."""
-    return Pipeline(config).register(source, target)
+    """One-shot registration (builds the evaluator each call, no warm-up; keep a Pipeline for streams)."""
+    return Pipeline(config, warmup=False).register(source, target)
 
 
 def verify(source: CloudLike, target: CloudLike, T_guess: np.ndarray, config: Optional[Config] = None):
-    return Pipeline(config).verify(source, target, T_guess)
+    return Pipeline(config, warmup=False).verify(source, target, T_guess)

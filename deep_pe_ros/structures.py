@@ -93,6 +93,8 @@ class Scores:
 
     score: np.ndarray
     confidence: Optional[np.ndarray] = None
+    refined: Optional[np.ndarray] = None          # (S, 4, 4) poses the evaluator already refined (FS-TCD)
+    timings_ms: Dict[str, float] = field(default_factory=dict)   # the evaluator's own stages
 
 
 @dataclass

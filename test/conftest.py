@@ -25,3 +25,14 @@ def real_pair_path():
     if not REAL_PAIR.exists():
         pytest.skip(f"real pair not found at {REAL_PAIR} (shared/data/real is absent on this machine)")
     return REAL_PAIR
+
+
+@pytest.fixture
+def one_torch_thread():
+    """Small tensors: a second intra-op thread only adds contention (badly so on a shared 2-core box)."""
+    import torch
+
+    n = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(n)

@@ -19,13 +19,7 @@ from deep_pe_ros.model.loss import loss_fn
 SMALL = {"d": 32, "heads": 4, "k": 8, "coarse_points": 48, "fine_points": 400}
 
 
-@pytest.fixture(autouse=True)
-def _one_thread():
-    """Small tensors: a second intra-op thread only adds contention (badly so on a shared 2-core box)."""
-    n = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(n)
+pytestmark = pytest.mark.usefixtures("one_torch_thread")
 
 
 def two_level(rng, pts) -> TwoLevel:

@@ -59,10 +59,12 @@ class DeepPEEvaluator(Evaluator):
         self.extractor = self.arch.extractor()
         self.chunk = int(chunk)
         self._token = next(_TOKENS)     # cache key of this model's per-pair encodings
-        self.timings_ms: dict = {}
 
-    def prepare(self, ctx):
-        """Pose-independent state of a pair for this model (memoised in ctx.cache)."""
+    def prepare(self, ctx, timings: dict | None = None):
+        """Pose-independent state of a pair for this model (memoised in ctx.cache).
+
+        ``timings`` receives ``extract`` / ``encode`` (ms) when the work was done by this call.
+        """
         key = f"deep_pe/state/{self._token}"
         hit = ctx.cache.get(key)
         if hit is not None:
@@ -75,21 +77,23 @@ class DeepPEEvaluator(Evaluator):
             geom = self.model.geometry(src, tgt, ctx.config.t, ctx.config.k, self.device)  # k, t: tunable
             code = self.model.encode(geom)
         ctx.cache[key] = (geom, code)
-        self.timings_ms["extract"] = (t1 - t0) * 1e3
-        self.timings_ms["encode"] = (time.perf_counter() - t1) * 1e3
+        if timings is not None:
+            timings["extract"] = (t1 - t0) * 1e3
+            timings["encode"] = (time.perf_counter() - t1) * 1e3
         return ctx.cache[key]
 
     def score(self, candidates: Candidates, ctx) -> Scores:
         if len(candidates) == 0:
             return Scores(score=np.zeros(0), confidence=np.zeros(0))
-        geom, code = self.prepare(ctx)
+        timings: dict = {}
+        geom, code = self.prepare(ctx, timings)
         t0 = time.perf_counter()
         with _threads(self.threads, self.device):
             conf = self.model.predict(geom, candidates.R, candidates.t, self.chunk, code).astype(np.float64)
-        self.timings_ms["score"] = (time.perf_counter() - t0) * 1e3
+        timings["score"] = (time.perf_counter() - t0) * 1e3
         if not np.isfinite(conf).all():     # never hand NaN to the selector
             conf = np.nan_to_num(conf, nan=0.0)
-        return Scores(score=conf, confidence=conf.copy())
+        return Scores(score=conf, confidence=conf.copy(), timings_ms=timings)
 
 
 __all__ = ["DeepPEEvaluator", "WeightsError"]
