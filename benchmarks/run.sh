@@ -15,3 +15,16 @@ $D bench --data datasets/test/indoor_hi datasets/test/indoor_lo --evaluators cc,
     --deltas 0.4 --lambdas 0.3,0.5,0.7 --extra-weights weighted_paa_3ep=runs/abl_weighted_paa_3ep.pt \
     --extra-weights bce_paa_3ep=runs/abl_bce_paa_3ep.pt --extra-weights weighted_nn_residual_3ep=runs/abl_weighted_nn_3ep.pt \
     --out benchmarks/ablation
+# Visibility (issue 7): fsv's rule/margin/window/weight chosen on train/val only (benchmarks/fsv/tuning.md);
+# the shipped model fine-tuned 4 more epochs with and without the visibility channel (same budget), then
+# every test set benchmarked with CC, fsv and the three Deep-PE models on the same candidates.
+$D data generate --kind outdoor --split val --pairs 30 --seed 0 --out datasets/val_outdoor/outdoor
+.venv/bin/python benchmarks/tune_fsv.py datasets/val/indoor_hi datasets/val/indoor_lo datasets/val_outdoor/outdoor \
+    datasets/train/indoor_lo:250 > benchmarks/fsv/tuning.md
+F="$D train --data datasets/train --val datasets/val --epochs 4 --workers 1 --threads 1 --cache runs/cache --seed 0 \
+    --init deep_pe_ros/weights/deep_pe_indoor_plain.pt --lr 3e-4"
+$F --visibility --out runs/ft_vis_4ep.pt
+$F --out runs/ft_plain_4ep.pt
+$D bench --data datasets/test/indoor_hi datasets/test/indoor_lo datasets/test/outdoor --evaluators cc,fsv,deep_pe \
+    --peers "" --deltas 0.4 --lambdas 0.3,0.5,0.7 --extra-weights deep_pe_plain_ft4=runs/ft_plain_4ep.pt \
+    --extra-weights deep_pe_visibility_ft4=runs/ft_vis_4ep.pt --out benchmarks/visibility

@@ -19,6 +19,24 @@ from .config import EVALUATORS, PRESETS, ConfigError, preset
 
 EXIT_USAGE = 2
 
+# Config fields of the sensor model, one CLI flag each (--sensor-model, --sensor-width, ...).
+SENSOR_FLAGS = (
+    ("sensor_model", str, "auto", "auto (the cloud file's own, e.g. pair files) | none | pinhole | spherical"),
+    ("sensor_width", int, 0, "pinhole pixels / spherical azimuth bins"),
+    ("sensor_height", int, 0, "pinhole pixels / spherical beams"),
+    ("sensor_fx", float, 0.0, "pinhole focal length x (px)"),
+    ("sensor_fy", float, 0.0, "pinhole focal length y (px)"),
+    ("sensor_cx", float, -1.0, "pinhole principal point x (px; default centre)"),
+    ("sensor_cy", float, -1.0, "pinhole principal point y (px; default centre)"),
+    ("sensor_hfov_deg", float, 0.0, "pinhole horizontal FoV instead of fx; spherical horizontal FoV (360)"),
+    ("sensor_vfov_deg", float, 0.0, "pinhole vertical FoV instead of fy"),
+    ("sensor_v_min_deg", float, -24.9, "spherical lowest beam elevation"),
+    ("sensor_v_max_deg", float, 2.0, "spherical highest beam elevation"),
+    ("sensor_h_res_deg", float, 0.0, "spherical azimuth step (when --sensor-width is not given)"),
+    ("sensor_min_range", float, 0.0, "nearest valid return (m)"),
+    ("sensor_max_range", float, 0.0, "farthest valid return (m; 0 = unlimited)"),
+)
+
 # Subcommands that live in their own modules: (module, help). Each module has add_cli(sub) / run_cli(args).
 _PLUGINS = {
     "data": ("deep_pe_ros.data.generate", "generate synthetic scan-pair data sets"),
@@ -68,6 +86,9 @@ def _add_register(sub) -> None:
     p.add_argument("--weights", help="Deep-PE weights file (default: the shipped one)")
     p.add_argument("--device", choices=("auto", "cpu", "cuda"), help="torch device (default auto)")
     p.add_argument("--gt", help="ground truth 4x4 (text or .npy) mapping SRC into TGT's frame")
+    g = p.add_argument_group("sensor model (free-space test of --evaluator fsv and visibility Deep-PE models)")
+    for name, kind, default, text in SENSOR_FLAGS:
+        g.add_argument("--" + name.replace("_", "-"), dest=name, type=kind, default=None, help=text)
     p.add_argument("--json", action="store_true", help="print one JSON object")
     p.set_defaults(func=_run_register)
 
@@ -77,9 +98,10 @@ def _run_register(args) -> int:
     from .metrics import is_success, pose_errors
     from .pipeline import Pipeline
 
+    sensor = {name: getattr(args, name, None) for name, *_ in SENSOR_FLAGS}
     cfg = preset(args.config, voxel_size=args.voxel_size, evaluator=args.evaluator, delta=args.delta,
                  lambda_=args.lam, max_correspondences=args.max_correspondences, weights=args.weights,
-                 device=args.device)
+                 device=args.device, **sensor)
     gt = load_matrix(args.gt) if args.gt else None
     src = load(args.src)
     tgt = load(args.tgt)
@@ -96,6 +118,8 @@ def _run_register(args) -> int:
     }
     if res.reason:
         out["reason"] = res.reason
+    if res.visibility is not None:
+        out["violation"] = res.visibility
     if gt is not None:
         rre, rte = pose_errors(res.transform, gt)
         out.update(rre_deg=float(rre), rte_m=float(rte), success=bool(is_success(res.transform, gt, cfg.preset)))
@@ -110,6 +134,8 @@ def _run_register(args) -> int:
     conf = "n/a (evaluator has none)" if res.confidence is None else f"{res.confidence:.3f}"
     print(f"confidence     {conf}")
     print(f"failed         {res.failed}{'  (' + res.reason + ')' if res.reason else ''}")
+    if res.visibility is not None:
+        print(f"free-space violation of the chosen pose {100 * res.visibility:.2f} %")
     if gt is not None:
         print(f"vs ground truth: RRE {out['rre_deg']:.3f} deg   RTE {out['rte_m'] * 100:.2f} cm   "
               f"success {out['success']}")

@@ -47,13 +47,20 @@ def _load_pcd(path: Path) -> np.ndarray:
 
 
 def load(path: str | Path, frame: str = "", key: Optional[str] = None) -> Cloud:
-    """Load ``.ply``, ``.pcd``, ``.npy``/``.npz`` (N×3+, first three columns xyz), KITTI ``.bin`` or text."""
+    """Load ``.ply``, ``.pcd``, ``.npy``/``.npz`` (N×3+, first three columns xyz), KITTI ``.bin`` or text.
+
+    ``FILE.npz:KEY`` picks an array of an ``.npz`` (e.g. ``pair.npz:tgt`` of a generated pair file).
+    """
     p = Path(path)
+    if not p.exists() and key is None and ".npz:" in str(path):
+        head, _, key = str(path).rpartition(":")
+        p = Path(head)
     if not p.exists():
         raise CloudError(f"{p}: no such file")
     if p.is_dir():
         raise CloudError(f"{p}: is a directory, not a point cloud file")
     suffix = p.suffix.lower()
+    sensor = None
     try:
         if suffix in (".ply", ".pcd"):
             pts = _load_pcd(p)
@@ -64,6 +71,14 @@ def load(path: str | Path, frame: str = "", key: Optional[str] = None) -> Cloud:
         elif suffix == ".npz":
             with np.load(p, allow_pickle=False) as z:
                 names = list(z.keys())
+                if "sensor" in names:        # pair files record their sensor (visibility reasoning)
+                    import json
+
+                    try:
+                        sensor = json.loads(str(z["sensor"])) or None
+                    except ValueError:
+                        sensor = None
+                    names.remove("sensor")
                 name = key or next((n for n in ("points", "xyz", "src", "pcd") if n in names),
                                    names[0] if names else None)
                 if name is None or name not in names:
@@ -82,7 +97,7 @@ def load(path: str | Path, frame: str = "", key: Optional[str] = None) -> Cloud:
         raise
     except Exception as exc:  # a corrupt file: report it in one line
         raise CloudError(f"{p}: cannot read ({type(exc).__name__}: {exc})") from None
-    return Cloud(points=clean(pts, str(p)), frame=frame or p.stem)
+    return Cloud(points=clean(pts, str(p)), frame=frame or p.stem, sensor=sensor)
 
 
 def save(path: str | Path, points: np.ndarray) -> None:

@@ -12,7 +12,8 @@ import math
 from dataclasses import dataclass, field
 from typing import Any, Optional
 
-EVALUATORS = ("cc", "mae", "mse", "fs_tcd", "deep_pe")
+EVALUATORS = ("cc", "mae", "mse", "fs_tcd", "fsv", "deep_pe")
+SENSOR_MODELS = ("auto", "none", "pinhole", "spherical")
 DEVICES = ("auto", "cpu", "cuda")
 PRESETS = ("indoor", "outdoor")
 
@@ -61,6 +62,29 @@ class Config:
     weights: str = ""
     device: str = "auto"
     seed: int = 0
+    # --- sensor model (free-space / visibility reasoning; the sensor sits at the cloud frame origin
+    # unless sensor_pose says otherwise) -----------------------------------------------------------
+    sensor_model: str = "auto"          # auto = what the cloud carries (pair files); none; pinhole; spherical
+    sensor_width: int = 0               # pinhole pixels; spherical azimuth bins (0 = 360/h_res)
+    sensor_height: int = 0              # pinhole pixels; spherical beams (rings)
+    sensor_fx: float = 0.0              # pinhole focal lengths (px); 0 = from hfov/vfov
+    sensor_fy: float = 0.0
+    sensor_cx: float = -1.0             # principal point (px); < 0 = image centre
+    sensor_cy: float = -1.0
+    sensor_hfov_deg: float = 0.0        # pinhole horizontal FoV; spherical horizontal FoV (0 = 360)
+    sensor_vfov_deg: float = 0.0        # pinhole vertical FoV
+    sensor_v_min_deg: float = -24.9     # spherical: lowest and highest beam elevation
+    sensor_v_max_deg: float = 2.0
+    sensor_h_res_deg: float = 0.0       # spherical azimuth step (used when sensor_width is 0)
+    sensor_min_range: float = 0.0
+    sensor_max_range: float = 0.0       # 0 = unlimited
+    sensor_pose: tuple = (0.0, 0.0, 0.0, 0.0, 0.0, 0.0)   # x y z roll pitch yaw of the sensor in the cloud frame
+    visibility_margin_factor: float = 2.0   # "clearly in front" = more than this many voxels
+    visibility_window: int = 2          # range image keeps the min over a (2w+1)^2 window
+    visibility_points: int = 2000       # keypoints tested per side (seeded subset)
+    visibility_symmetric: bool = True   # also test the target against the source's image (inverse pose)
+    fsv_weight: float = 100.0           # fsv score = ln(CC) - fsv_weight * violation, i.e. CC * exp(-w v)
+    max_violation: float = 0.0          # fail a pose whose free-space violation share exceeds it (0 = off)
     # --- explicit metre overrides (0 = derive from voxel_size) ----------------------------------
     d_thr_m: float = 0.0
     inlier_threshold_m: float = 0.0
@@ -106,6 +130,35 @@ class Config:
     def fs_tcd_sigma(self) -> float:
         return self.fs_tcd_sigma_factor * self.voxel_size
 
+    @property
+    def visibility_margin(self) -> float:
+        return self.visibility_margin_factor * self.voxel_size
+
+    def sensor_override(self) -> Optional[dict]:
+        """The configured sensor as a dict for ``visibility.sensor_from_dict``; None = use the cloud's."""
+        m = self.sensor_model
+        if m == "auto":
+            return None
+        if m == "none":
+            return {"model": "none"}
+        rng = {"min_range": self.sensor_min_range, "max_range": self.sensor_max_range}
+        if m == "pinhole":
+            d = {"model": "pinhole", "width": self.sensor_width, "height": self.sensor_height, **rng}
+            if self.sensor_fx > 0:
+                d.update(fx=self.sensor_fx, fy=self.sensor_fy if self.sensor_fy > 0 else self.sensor_fx,
+                         cx=self.sensor_cx, cy=self.sensor_cy)
+            else:
+                d.update(hfov_deg=self.sensor_hfov_deg, vfov_deg=self.sensor_vfov_deg)
+            return d
+        hfov = self.sensor_hfov_deg if self.sensor_hfov_deg > 0 else 360.0
+        d = {"model": "spherical", "rows": self.sensor_height, "v_min_deg": self.sensor_v_min_deg,
+             "v_max_deg": self.sensor_v_max_deg, "h_fov_deg": hfov, **rng}
+        if self.sensor_width > 0:
+            d["cols"] = self.sensor_width
+        else:
+            d["h_res_deg"] = self.sensor_h_res_deg
+        return d
+
     def shortlist_size(self, num_candidates: int) -> int:
         """⌈δ·|H|⌉ candidates survive the CC pre-selection (at least one)."""
         if num_candidates <= 0:
@@ -140,23 +193,40 @@ class Config:
                      "nms_radius_factor", "inlier_factor", "refine_factor", "t_factor"):
             need(getattr(self, name) > 0, name, "must be > 0")
         need(len(tuple(self.viewpoint)) == 3, "viewpoint", "must have three numbers")
+        need(self.sensor_model in SENSOR_MODELS, "sensor_model", f"must be one of {', '.join(SENSOR_MODELS)}")
+        need(len(tuple(self.sensor_pose)) == 6, "sensor_pose", "must have six numbers (x y z roll pitch yaw)")
+        need(self.visibility_margin_factor > 0, "visibility_margin_factor", "must be > 0")
+        need(0 <= self.visibility_window <= 5, "visibility_window", "must be in [0, 5]")
+        need(self.visibility_points >= 0, "visibility_points", "must be >= 0 (0 = all)")
+        need(self.fsv_weight >= 0, "fsv_weight", "must be >= 0")
+        need(0.0 <= self.max_violation <= 1.0, "max_violation", "must be in [0, 1] (0 = off)")
+        if self.sensor_model in ("pinhole", "spherical"):
+            from .visibility import SensorError, sensor_from_dict
+
+            try:
+                sensor_from_dict(self.sensor_override())
+            except SensorError as e:
+                raise ConfigError(f"sensor_model: {e}") from None
         return self
 
     def to_dict(self) -> dict:
         d = dataclasses.asdict(self)
         d["viewpoint"] = list(self.viewpoint)
+        d["sensor_pose"] = list(self.sensor_pose)
         return d
 
 
 def preset(name: str = "indoor", **overrides: Any) -> Config:
     """Presets: ``indoor`` (3DMatch-like RGB-D fragments, 5 cm) and ``outdoor`` (LiDAR, 30 cm)."""
+    # max_violation: the smallest of 0.5/1/2/5 % that flagged no successful registration of the
+    # validation sets (benchmarks/fsv/gate.md); it only acts when the clouds' sensor model is known.
     if name == "indoor":
-        cfg = Config(preset="indoor", voxel_size=0.05)
+        cfg = Config(preset="indoor", voxel_size=0.05, max_violation=0.02)
     elif name == "outdoor":
         # KITTI-style: 1.2 m IRLS threshold (= 4 voxels), wider NMS, bigger consensus sets, 20 power
         # iterations (SC2-PCR's final KITTI configuration); keypoints are capped before matching.
         cfg = Config(preset="outdoor", voxel_size=0.30, refine_factor=4.0, nms_radius_factor=2.0,
-                     k1=40, k2=30, n_pow=20, max_keypoints=8000, d_thr_factor=2.0)
+                     k1=40, k2=30, n_pow=20, max_keypoints=8000, d_thr_factor=2.0, max_violation=0.05)
     else:
         raise ConfigError(f"config: unknown preset {name!r} (use indoor or outdoor)")
     for key, value in overrides.items():

@@ -145,8 +145,51 @@ class FSTCD(Evaluator):
         return Scores(out, refined=refined)
 
 
+class EvaluatorUnavailable(ValueError):
+    """The evaluator cannot judge this pair (e.g. no sensor model for a visibility test)."""
+
+
+class FSV(Evaluator):
+    """Free-space violation: correspondence count, minus the share of points the sensor would have seen.
+
+    score = ln(max(CC, 1)) − ``fsv_weight`` · violation, i.e. CC · exp(−w·v): every 1 % of violation
+    (at w = 100) costs a factor e of correspondence support. Violation is the share of (keypoint) source
+    points that the pose puts more than ``visibility_margin`` in front of the target's observed range at
+    their pixel (averaged with the target-into-source share when both sensors are known; design note
+    §12.7). CC carries the "how much agrees" evidence, the violation vetoes the poses that nest one
+    scan *through* the other. Rule, margin (2 voxels), window (2) and weight were chosen on the
+    training/validation splits (benchmarks/fsv/tuning.md). Without a sensor model it refuses
+    (``EvaluatorUnavailable``) rather than guess.
+    """
+
+    name = "fsv"
+
+    def __init__(self, config: Config):
+        super().__init__(config)
+        if config.sensor_model == "none":
+            raise EvaluatorUnavailable("fsv: needs a sensor model (sensor_model is 'none')")
+
+    def score(self, candidates, ctx):
+        import time
+
+        from . import visibility
+
+        cfg = ctx.config
+        t0 = time.perf_counter()
+        pv = visibility.from_config(ctx, cfg)
+        if pv is None:
+            raise EvaluatorUnavailable("fsv: no sensor model for the target cloud (set sensor_model and its "
+                                       "intrinsics, or give pair files a sensor)")
+        t1 = time.perf_counter()
+        cc = correspondence_count(ctx.residuals(candidates), cfg.inlier_threshold)
+        st = pv.statistics(candidates.R, candidates.t, cfg.visibility_margin)
+        score = np.log(np.maximum(cc, 1.0)) - cfg.fsv_weight * st.violation
+        return Scores(score, timings_ms={"range_images": (t1 - t0) * 1e3,
+                                         "score": (time.perf_counter() - t1) * 1e3})
+
+
 _REGISTRY: Dict[str, Callable[[Config], Evaluator]] = {
-    "cc": CC, "mae": MAE, "mse": MSE, "fs_tcd": FSTCD,
+    "cc": CC, "mae": MAE, "mse": MSE, "fs_tcd": FSTCD, "fsv": FSV,
 }
 
 

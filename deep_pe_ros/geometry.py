@@ -54,6 +54,14 @@ def rte_m(t_est: np.ndarray, t_gt: np.ndarray) -> np.ndarray:
     return np.linalg.norm(np.asarray(t_est, np.float64) - np.asarray(t_gt, np.float64), axis=-1)
 
 
+def rpy_to_matrix(roll: float, pitch: float, yaw: float) -> np.ndarray:
+    """R = Rz(yaw) Ry(pitch) Rx(roll) (REP 103 fixed-axis roll, pitch, yaw)."""
+    cr, sr, cp, sp, cy, sy = np.cos(roll), np.sin(roll), np.cos(pitch), np.sin(pitch), np.cos(yaw), np.sin(yaw)
+    return np.array([[cy * cp, cy * sp * sr - sy * cr, cy * sp * cr + sy * sr],
+                     [sy * cp, sy * sp * sr + cy * cr, sy * sp * cr - cy * sr],
+                     [-sp, cp * sr, cp * cr]])
+
+
 def quaternion_to_matrix(q_xyzw: np.ndarray) -> np.ndarray:
     x, y, z, w = np.asarray(q_xyzw, dtype=np.float64) / (np.linalg.norm(q_xyzw) + 1e-300)
     return np.array([

@@ -15,7 +15,7 @@ from typing import Dict, Optional, Union
 import numpy as np
 
 from . import features as feat
-from . import matching, sc2pcr
+from . import matching, sc2pcr, visibility
 from .clouds import clean
 from .config import Config, preset
 from .evaluators import Evaluator, PairContext, correspondence_count, get_evaluator
@@ -26,7 +26,13 @@ CloudLike = Union[Cloud, np.ndarray]
 
 def _as_cloud(c: CloudLike, what: str) -> Cloud:
     if isinstance(c, Cloud):
-        return Cloud(points=clean(c.points, what), frame=c.frame, viewpoint=c.viewpoint, sensor=c.sensor)
+        pixels = c.pixels
+        if pixels is not None:       # keep the grid rows of the points that survive cleaning
+            pts = np.asarray(c.points)
+            keep = np.isfinite(pts[:, :3]).all(axis=1) if pts.ndim == 2 and pts.shape[1] >= 3 else None
+            pixels = np.asarray(pixels)[keep] if keep is not None and len(pixels) == len(pts) else None
+        return Cloud(points=clean(c.points, what), frame=c.frame, viewpoint=c.viewpoint, sensor=c.sensor,
+                     pixels=pixels)
     return Cloud(points=clean(c, what))
 
 
@@ -113,6 +119,9 @@ def select(prep: Prepared, evaluator: Evaluator, config: Optional[Config] = None
     r = np.linalg.norm(ctx.corr.P.astype(np.float64) @ T[:3, :3].T + T[:3, 3] - ctx.corr.Q, axis=1)
     inliers = int((r < cfg.inlier_threshold).sum())
     timings["refine"] = _ms(t0)
+    t0 = time.perf_counter()
+    violation = chosen_violation(ctx, cfg, T)
+    timings["visibility"] = _ms(t0)
     conf = None
     reason = ""
     if scores.confidence is not None:
@@ -124,10 +133,23 @@ def select(prep: Prepared, evaluator: Evaluator, config: Optional[Config] = None
         failed = inliers < cfg.min_inliers
         if failed:
             reason = f"only {inliers} inliers (min_inliers {cfg.min_inliers})"
+    if not failed and violation is not None and cfg.max_violation > 0 and violation > cfg.max_violation:
+        failed = True
+        reason = f"free-space violation {100 * violation:.1f} % above max_violation {100 * cfg.max_violation:.1f} %"
     return Result(transform=T, confidence=conf, failed=failed, evaluator=evaluator.name,
                   candidates=prep.candidates, cc=prep.cc, shortlist=sl, scores=scores.score,
                   confidences=scores.confidence, best=best, num_correspondences=N, timings_ms=timings,
-                  reason=reason, inlier_fraction=inliers / max(N, 1))
+                  reason=reason, inlier_fraction=inliers / max(N, 1), visibility=violation)
+
+
+def chosen_violation(ctx: PairContext, cfg: Config, T: np.ndarray) -> Optional[float]:
+    """Free-space violation share of pose T when a sensor model is known (else None)."""
+    if cfg.sensor_model == "none":
+        return None
+    pv = visibility.from_config(ctx, cfg)
+    if pv is None:
+        return None
+    return float(pv.statistics(T[None, :3, :3], T[None, :3, 3], cfg.visibility_margin).violation[0])
 
 
 class Pipeline:

@@ -10,12 +10,17 @@ import numpy as np
 
 @dataclass
 class Cloud:
-    """Points in their sensor frame. ``viewpoint`` is the sensor origin in that frame (for normals)."""
+    """Points in their sensor frame. ``viewpoint`` is the sensor origin in that frame (for normals).
+
+    ``sensor`` describes the range sensor (``visibility.sensor_from_dict``); ``pixels`` (n, 2) gives the
+    row/column of each point of an organized cloud (height > 1), whose grid is then its range image.
+    """
 
     points: np.ndarray
     frame: str = ""
     viewpoint: Optional[np.ndarray] = None
     sensor: Optional[dict] = None
+    pixels: Optional[np.ndarray] = None
 
     def __len__(self) -> int:
         return int(self.points.shape[0])
@@ -115,6 +120,7 @@ class Result:
     timings_ms: Dict[str, float] = field(default_factory=dict)
     reason: str = ""                      # why failed, when it did
     inlier_fraction: float = 0.0          # share of correspondences within τ under ``transform``
+    visibility: Optional[float] = None    # free-space violation share of ``transform`` (with a sensor model)
 
     def candidate_score(self, index: int) -> Optional[float]:
         """Score of candidate ``index`` if it was on the shortlist."""

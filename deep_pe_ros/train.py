@@ -77,6 +77,7 @@ class PairData:
     cand_cc: np.ndarray       # (S,)
     cand_d: np.ndarray        # (S,)
     shortlist: np.ndarray     # indices of the CC shortlist (what the evaluator scores at inference)
+    vis: object = None        # visibility.PairVisibility of the pair's range images (visibility models)
 
 
 def pose_rmse(R: np.ndarray, t: np.ndarray, T_gt: np.ndarray, mu: np.ndarray, M2: np.ndarray) -> np.ndarray:
@@ -185,6 +186,47 @@ def _load_pair(path: Path, beta_voxels: Optional[float] = None) -> PairData:
                     **{k: z[k] for k in _ARR}, **meta)
 
 
+def _vis_path(cache_path: Path) -> Path:
+    return cache_path.with_name(cache_path.name[:-len(".npz")] + ".vis.npz")
+
+
+def save_range_images(pair_path: Path, out: Path) -> bool:
+    """Raw range images of a pair file's two clouds from its recorded sensor (False: no sensor)."""
+    from . import visibility
+
+    z = np.load(pair_path, allow_pickle=False)
+    sensor = json.loads(str(z["sensor"])) if "sensor" in z.files else {}
+    model = visibility.sensor_from_dict(sensor) if sensor else None
+    if model is None:
+        return False
+    src = visibility.RangeImage.build(z["src"], model, window=0)
+    tgt = visibility.RangeImage.build(z["tgt"], model, window=0)
+    tmp = out.with_name(out.name + ".tmp.npz")
+    np.savez(tmp, sensor=np.array(json.dumps(model.to_dict())), src_raw=src.raw.numpy(), tgt_raw=tgt.raw.numpy())
+    tmp.replace(out)
+    return True
+
+
+def load_range_images(cache_path: Path, window: int):
+    """The PairVisibility (range images only) saved beside a cache file, or None."""
+    import torch
+
+    from . import visibility
+
+    f = _vis_path(Path(cache_path))
+    if not f.exists():
+        return None
+    z = np.load(f, allow_pickle=False)
+    model = visibility.sensor_from_dict(json.loads(str(z["sensor"])))
+
+    def image(raw):
+        raw = torch.as_tensor(raw)
+        return visibility.RangeImage(model, visibility._window_min(raw, window, visibility._wraps(model)), raw)
+
+    return visibility.PairVisibility(target_image=image(z["tgt_raw"]), source_points=np.zeros((0, 3)),
+                                     source_image=image(z["src_raw"]))
+
+
 def _cache_name(path: Path, extractor, voxel) -> str:
     st = path.stat()
     key = json.dumps([CACHE_VERSION, str(path.resolve()), st.st_size, st.st_mtime_ns, extractor.key, voxel])
@@ -216,7 +258,9 @@ def list_pairs(d) -> List[Path]:
 
 def prepare_all(paths: Sequence[Path], arch, cache_dir: Path, voxel=None, workers: int = 2,
                 progress: bool = True, what: str = "pairs") -> List[Path]:
-    """Cache files of the usable pairs (computed where missing, in ``workers`` processes)."""
+    """Cache files of the usable pairs (computed where missing, in ``workers`` processes); with a
+    visibility model also their range images beside them (cheap, done here).
+    """
     cache_dir.mkdir(parents=True, exist_ok=True)
     ext = arch.extractor()
     jobs = [(p, cache_dir / _cache_name(p, ext, voxel)) for p in paths]
@@ -238,6 +282,12 @@ def prepare_all(paths: Sequence[Path], arch, cache_dir: Path, voxel=None, worker
                 _report(*_prepare_worker(job))
                 bar.update()
         bar.close()
+    if getattr(arch, "visibility", False):
+        from tqdm import tqdm
+
+        for p, c in tqdm([(p, c) for p, c in jobs if c.exists() and not _vis_path(c).exists()],
+                         desc=f"range images of {what}", disable=not progress, file=sys.stderr):
+            save_range_images(p, _vis_path(c))
     return [c for _, c in jobs if c.exists()]
 
 
@@ -330,12 +380,15 @@ def evaluate(model, pairs: Sequence[Path], device="cpu", chunk: int = 128, progr
     all_p, all_y = [], []
     for i, path in enumerate(tqdm(pairs, desc="validating", disable=not progress, leave=False, file=sys.stderr)):
         pd = _load_pair(path, beta_voxels)
+        if model.arch.visibility:
+            pd.vis = load_range_images(path, model.arch.vis_window)
         R, t, d, cc = validation_poses(pd, i)
         if len(R) == 0:
             n += 1
             continue
         with torch.no_grad():
-            geom = model.geometry(pd.src, pd.tgt, pd.t, model.arch.k, device)
+            geom = model.geometry(pd.src, pd.tgt, pd.t, model.arch.k, device, vis=pd.vis,
+                                  margin=model.arch.vis_margin_factor * pd.voxel)
             p = model.predict(geom, R, t, chunk)
         y = d < pd.beta
         best = int(np.argmax(p))
@@ -385,13 +438,16 @@ def train(data_dir, val_dir, out, epochs: int = 20, resume=None, seed: int = 0, 
           n_pos: int = 10, n_neg: int = 10, device: str = "cpu", cache_dir=None, workers: int = 2,
           voxel: Optional[float] = None, threads: Optional[int] = None, max_steps_per_epoch: int = 0,
           geo: bool = True, val_fraction: float = 0.1, arch: Optional[dict] = None,
-          beta_voxels: float = BETA_VOXELS, log=None) -> dict:
+          beta_voxels: float = BETA_VOXELS, log=None, init=None, vis_dropout: float = 0.2) -> dict:
     """Train Deep-PE; returns {"out", "checkpoint", "history", "best"}. See the module docstring.
 
     ``val_dir=None`` holds out ``val_fraction`` of the training pairs. ``max_steps_per_epoch`` > 0
     caps an epoch (quick experiments). ``ablation="nn_residual"`` replaces PAA by the nearest
     neighbour's feature residual (paper Tables E/F). ``arch`` overrides other Arch fields (d, k, ...).
     ``beta_voxels``: a pose is correct when d(x) < beta_voxels·voxel (4 → 0.2 m indoor, 1.2 m outdoor).
+    ``init``: start from this weights file (fine-tuning; ``arch`` may add e.g. ``visibility``: the new
+    inputs start at zero weight, so the first step is the loaded model). ``vis_dropout``: share of
+    steps whose pair is shown without range images, so a visibility model still works without a sensor.
     """
     import torch
 
@@ -419,6 +475,13 @@ def train(data_dir, val_dir, out, epochs: int = 20, resume=None, seed: int = 0, 
         seed = int(ck.get("seed", seed))
         if model.arch.mixer != ablation:
             log(f"resuming {resume}: keeping its mixer {model.arch.mixer!r}")
+    elif init:
+        from .model.weights import load_weights
+
+        base, _ = load_weights(init, dev)
+        torch.manual_seed(seed)
+        model = DeepPENet(Arch.from_dict({**base.arch.to_dict(), **(arch or {})})).to(dev)
+        transplant(base, model)
     else:
         torch.manual_seed(seed)
         model = DeepPENet(Arch(**{"mixer": ablation, "geo": geo, **(arch or {})})).to(dev)
@@ -451,7 +514,7 @@ def train(data_dir, val_dir, out, epochs: int = 20, resume=None, seed: int = 0, 
     meta_base = {"data": str(data_dir), "val": str(val_dir) if val_dir else None, "pairs": len(train_c),
                  "val_pairs": len(val_c), "seed": seed, "loss": loss, "lr": lr, "lr_min": lr_min,
                  "epochs": epochs, "n_pos": n_pos, "n_neg": n_neg, "torch": torch.__version__,
-                 "beta_voxels": beta_voxels, "tau_voxels": TAU_VOXELS}
+                 "beta_voxels": beta_voxels, "tau_voxels": TAU_VOXELS, "init": str(init) if init else None}
     from tqdm import tqdm
 
     for epoch in range(start_epoch, epochs):
@@ -467,7 +530,10 @@ def train(data_dir, val_dir, out, epochs: int = 20, resume=None, seed: int = 0, 
             pd = _load_pair(train_c[pi], beta_voxels)
             rng = np.random.default_rng([seed, epoch, j])
             R, t, d, y = sample_poses(pd, rng, n_pos, n_neg)
-            geom = model.geometry(pd.src, pd.tgt, pd.t, arch.k, dev, knn="kdtree")
+            if arch.visibility and rng.random() >= vis_dropout:
+                pd.vis = load_range_images(train_c[pi], arch.vis_window)
+            geom = model.geometry(pd.src, pd.tgt, pd.t, arch.k, dev, knn="kdtree", vis=pd.vis,
+                                  margin=arch.vis_margin_factor * pd.voxel)
             code = model.encode(geom)
             logits = model(geom, code, torch.as_tensor(R, dtype=torch.float32, device=dev),
                            torch.as_tensor(t, dtype=torch.float32, device=dev))
@@ -508,6 +574,23 @@ def train(data_dir, val_dir, out, epochs: int = 20, resume=None, seed: int = 0, 
     return {"out": str(out), "checkpoint": str(ckpt_path), "history": history, "best": best}
 
 
+def transplant(src, dst) -> None:
+    """Copy ``src``'s weights into ``dst``; tensors that grew (new input columns) keep zeros there."""
+    import torch
+
+    theirs = src.state_dict()
+    with torch.no_grad():
+        for name, mine in dst.state_dict().items():
+            if name not in theirs:
+                continue
+            w = theirs[name]
+            if w.shape == mine.shape:
+                mine.copy_(w)
+            elif w.dim() == mine.dim() == 2 and w.shape[0] == mine.shape[0] and w.shape[1] < mine.shape[1]:
+                mine.zero_()
+                mine[:, :w.shape[1]] = w
+
+
 def json_safe_ckpt(ck: dict) -> dict:
     """History/best dicts as plain JSON types (NaN kept as float) so weights_only loading accepts them."""
     ck = dict(ck)
@@ -537,6 +620,10 @@ def add_cli(subparsers) -> argparse.ArgumentParser:
     p.add_argument("--workers", type=int, default=2, help="processes for preparing pairs")
     p.add_argument("--voxel", type=float, default=None, help="override the preset voxel size")
     p.add_argument("--threads", type=int, default=None, help="torch CPU threads")
+    p.add_argument("--init", default=None, metavar="WEIGHTS", help="start from these weights (fine-tune)")
+    p.add_argument("--visibility", action="store_true",
+                   help="add the free-space visibility channel (needs pairs that record their sensor)")
+    p.add_argument("--lr-min", type=float, default=1e-5)
     p.add_argument("--beta-voxels", type=float, default=BETA_VOXELS,
                    help="a pose is correct when the GT-correspondence RMSE < this many voxels (4)")
     p.add_argument("--no-progress", action="store_true")
@@ -548,7 +635,8 @@ def run_cli(args) -> int:
     res = train(args.data, args.val, args.out, epochs=args.epochs, resume=args.resume, seed=args.seed,
                 loss=args.loss, progress=not args.no_progress, ablation=args.ablation, lr=args.lr,
                 device=args.device, cache_dir=args.cache, workers=args.workers, voxel=args.voxel,
-                threads=args.threads, beta_voxels=args.beta_voxels)
+                threads=args.threads, beta_voxels=args.beta_voxels, init=args.init, lr_min=args.lr_min,
+                arch={"visibility": True} if args.visibility else None)
     best = res["best"] or {}
     print(f"wrote {res['out']} (best epoch {best.get('epoch')}, val recall {best.get('recall', float('nan')):.3f})")
     return 0

@@ -36,3 +36,16 @@ def one_torch_thread():
     torch.set_num_threads(1)
     yield
     torch.set_num_threads(n)
+
+
+@pytest.fixture(scope="module")
+def ros_context():
+    """An rclpy context of its own per test module (ROS env from ros_helpers: domain, localhost, SHM)."""
+    import rclpy
+    import ros_helpers as rh
+
+    rh.setup_ros_env()
+    ctx = rclpy.Context()
+    rclpy.init(context=ctx)
+    yield ctx
+    rclpy.shutdown(context=ctx)

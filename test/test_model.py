@@ -428,3 +428,57 @@ def test_package_exports():
 
     assert m.DeepPEEvaluator.__name__ == "DeepPEEvaluator"
     assert Path(W.WEIGHTS_DIR).name == "weights"
+
+
+# ---- visibility channel ----------------------------------------------------------------------------
+def _plane_visibility(extent=1.0):
+    """Range images of a camera 2 m in front of the unit cube, looking along +z, for both clouds."""
+    from deep_pe_ros import visibility as vis
+
+    cam = vis.Pinhole(width=40, height=40, fx=30.0, fy=30.0, cx=19.5, cy=19.5)
+    u, v = np.meshgrid(np.arange(40), np.arange(40))
+    depth = 0.5
+    wall = np.stack([(u.ravel() - 19.5) / 30.0 * depth, (v.ravel() - 19.5) / 30.0 * depth,
+                     np.full(u.size, depth)], 1)
+    img = vis.RangeImage.build(wall, cam, window=1)
+    return vis.PairVisibility(target_image=img, source_points=np.zeros((0, 3)), source_image=img)
+
+
+def test_visibility_features_are_zero_without_images_and_flag_free_space():
+    rng = np.random.default_rng(5)
+    src, tgt = random_two_level(rng), random_two_level(rng)
+    R, t = near_poses(rng, 3)
+    Rt, tt = torch.as_tensor(R, dtype=torch.float32), torch.as_tensor(t, dtype=torch.float32)
+    geom = DeepPENet.geometry(src, tgt, T_NEAR, 8)
+    assert torch.equal(DeepPENet.visibility_features(geom, Rt, tt), torch.zeros(3, 8))
+    geom = DeepPENet.geometry(src, tgt, T_NEAR, 8, vis=_plane_visibility(), margin=0.05)
+    # Poses that push the cube (0..1 m deep) toward the camera put points in front of the wall at 0.5 m.
+    eye = torch.eye(3).expand(2, 3, 3)
+    f = DeepPENet.visibility_features(geom, eye, torch.tensor([[-0.5, -0.5, 1.0], [-0.5, -0.5, -0.3]]))
+    assert f.shape == (2, 8) and torch.isfinite(f).all()
+    assert f[1, 0] > 0.1 and f[0, 0] == 0      # violation share (log-scaled): in front vs behind the wall
+    assert float(f.abs().max()) <= 1.0
+
+
+def test_visibility_model_from_plain_weights_starts_identical_and_batches():
+    from deep_pe_ros.train import transplant
+
+    rng = np.random.default_rng(6)
+    src, tgt = random_two_level(rng), random_two_level(rng)
+    plain = make_net(small_arch(), seed=1)
+    with_vis = DeepPENet(small_arch(visibility=True))
+    transplant(plain, with_vis)
+    with_vis.eval()
+    assert with_vis.head[0].weight.shape[1] == plain.head[0].weight.shape[1] + 8
+    R, t = near_poses(rng, 7)
+    g_plain = plain.geometry(src, tgt, T_NEAR, 8)
+    g_vis = with_vis.geometry(src, tgt, T_NEAR, 8, vis=_plane_visibility(), margin=0.05)
+    a = plain.predict(g_plain, R, t)
+    b = with_vis.predict(g_vis, R, t)
+    assert np.allclose(a, b, atol=1e-6)      # new inputs start at zero weight
+    with torch.no_grad():
+        with_vis.head[0].weight[:, -8:].normal_()
+    batched = with_vis.predict(g_vis, R, t, chunk=7)
+    single = np.concatenate([with_vis.predict(g_vis, R[i:i + 1], t[i:i + 1], chunk=1) for i in range(7)])
+    assert np.allclose(batched, single, atol=1e-5)
+    assert not np.allclose(batched, a, atol=1e-4)

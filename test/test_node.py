@@ -198,17 +198,6 @@ def real():
     return pair
 
 
-@pytest.fixture(scope="module")
-def ros_context():
-    import rclpy
-
-    rh.setup_ros_env()
-    ctx = rclpy.Context()
-    rclpy.init(context=ctx)
-    yield ctx
-    rclpy.shutdown(context=ctx)
-
-
 def _moved_source(real, seed: int):
     """The real source moved by a known rigid motion A; ground truth becomes T·A⁻¹."""
     src, tgt, T = real

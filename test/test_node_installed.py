@@ -22,17 +22,6 @@ pytestmark = [pytest.mark.ros, pytest.mark.slow, pytest.mark.colcon]
 LAMBDA = 0.065   # cc's inlier-fraction proxy: a good real pair scores 0.08-0.10 (see test_node)
 
 
-@pytest.fixture(scope="module")
-def ros_context():
-    import rclpy
-
-    rh.setup_ros_env()
-    ctx = rclpy.Context()
-    rclpy.init(context=ctx)
-    yield ctx
-    rclpy.shutdown(context=ctx)
-
-
 def _installed_env(prefix: Path):
     env = rh.setup_ros_env(_env(prefix))
     env.update(PYTHONUNBUFFERED="1", RCUTILS_COLORIZED_OUTPUT="0")

@@ -148,6 +148,9 @@ def write_report(records: List[dict], opts, out: Path, machine: str, wall_s: flo
         md += ["## Table 6 analog: failure-scene recognition vs λ", "",
                "No evaluator with a confidence ran (Deep-PE unavailable), so there is no FSRR table.", ""]
 
+    # --- free-space violation gate ------------------------------------------------------------------------
+    md += _violation_section(records, methods, sets, by_set)
+
     # --- RR vs δ -----------------------------------------------------------------------------------------------
     rows = []
     delta_rows = []
@@ -212,6 +215,50 @@ def write_report(records: List[dict], opts, out: Path, machine: str, wall_s: flo
     text = "\n".join(md)
     (out / "report.md").write_text(text + "\n")
     return text
+
+
+VIOLATION_GATES = (0.005, 0.01, 0.02, 0.05)
+
+
+def _violation_section(records, methods, sets, by_set) -> List[str]:
+    """How well the chosen pose's free-space violation flags failures (pairs with a sensor model only).
+
+    A cell "a / b": share of failure scenes (no correct candidate) whose chosen pose violates more than
+    the gate (a), share of successful registrations that do (b, false alarms). For evaluators with a
+    confidence, "+λ" rows combine both flags: failed = confidence < λ or violation > gate.
+    """
+    rows = []
+    for m in methods:
+        for s in sets:
+            recs = [r for r in by_set[s] if r["methods"].get(m, {}).get("violation") is not None]
+            if not recs:
+                continue
+            v = np.array([r["methods"][m]["violation"] for r in recs], float)
+            fail_scene = np.array([not r["oracle"] for r in recs])
+            succ = np.array([r["methods"][m]["success"] for r in recs])
+            conf = [r["methods"][m].get("confidence") for r in recs]
+            med_ok = _fmt(100 * np.median(v[succ]), 2) if succ.any() else "–"
+            med_fail = _fmt(100 * np.median(v[fail_scene]), 2) if fail_scene.any() else "–"
+
+            def cell(flag):
+                a = 100 * flag[fail_scene].mean() if fail_scene.any() else float("nan")
+                b = 100 * flag[succ].mean() if succ.any() else float("nan")
+                return f"{_fmt(a, 0)} / {_fmt(b, 0)}"
+
+            rows.append([m, s, f"{int(fail_scene.sum())} / {int(succ.sum())}", med_ok, med_fail]
+                        + [cell(v > g) for g in VIOLATION_GATES])
+            if all(c is not None for c in conf):
+                low = np.array(conf, float) < 0.5
+                rows.append([f"{m} +λ=0.5", s, "", "", "", ] + [cell(low | (v > g)) for g in VIOLATION_GATES])
+    if not rows:
+        return []
+    return ["## Free-space violation of the chosen pose (max_violation gate)", "",
+            "Pairs whose sensor model is known. Each gate cell: share of failure scenes (no correct candidate) "
+            "whose chosen pose violates more than the gate / share of successful registrations that do (false "
+            "alarms), in %. '+λ=0.5' rows: failed = confidence < 0.5 or violation > gate.", "",
+            _table(["method", "set", "#failure scenes / #successes", "median violation, successes (%)",
+                    "median violation, failure scenes (%)"] + [f"gate {100 * g:g} %" for g in VIOLATION_GATES],
+                   rows), ""]
 
 
 def _write_dicts(path: Path, rows: List[dict]) -> None:

@@ -17,11 +17,13 @@ from typing import Dict, List, Optional
 
 import numpy as np
 
+from .. import visibility
 from ..config import EVALUATORS, preset
-from ..evaluators import get_evaluator
+from ..evaluators import EvaluatorUnavailable, get_evaluator
 from ..metrics import inlier_ratio, is_success, pose_errors
 from ..pipeline import prepare, select, shortlist
 from ..sc2pcr import refine
+from ..structures import Cloud
 from .peers import PEERS, load_peers, timed_run
 
 DEFAULT_LAMBDAS = (0.1, 0.2, 0.3, 0.4, 0.5, 0.6, 0.7, 0.8, 0.9)
@@ -80,7 +82,12 @@ def _pair_record(pair: dict, set_name: str, opts: BenchOptions, evs: _Evaluators
     cfg = preset(kind, **overrides)
     rec = {"set": set_name, "pair": pair["name"], "kind": kind, "overlap": float(pair.get("overlap", np.nan)),
            "methods": {}, "unavailable": {}}
-    prep = prepare(pair["src"], pair["tgt"], cfg, need_knn="fs_tcd" in evs.rows)
+    sensor = pair.get("sensor") or None
+    prep = prepare(Cloud(pair["src"], sensor=sensor), Cloud(pair["tgt"], sensor=sensor), cfg,
+                   need_knn="fs_tcd" in evs.rows)
+    t0 = time.perf_counter()
+    visibility.from_config(prep.ctx, cfg)      # range images once per pair (fsv, visibility models, check)
+    prep.timings_ms["range_images"] = (time.perf_counter() - t0) * 1e3
     cands = prep.candidates
     corr = prep.ctx.corr
     rec["num_correspondences"] = len(corr)
@@ -95,11 +102,16 @@ def _pair_record(pair: dict, set_name: str, opts: BenchOptions, evs: _Evaluators
         if isinstance(ev, str):
             rec["unavailable"][row] = ev
             continue
-        res = select(prep, ev, cfg)
+        try:
+            res = select(prep, ev, cfg)
+        except EvaluatorUnavailable as exc:          # e.g. fsv on a pair without a sensor model
+            rec["unavailable"][row] = f"unavailable ({exc})"
+            continue
         rre, rte = pose_errors(res.transform, T_gt)
         m = {"success": bool(is_success(res.transform, T_gt, kind)), "rre_deg": float(rre), "rte_m": float(rte),
              "confidence": res.confidence, "failed": bool(res.failed),
-             "evaluation_ms": res.timings_ms.get("evaluation", 0.0), "refine_ms": res.timings_ms.get("refine", 0.0)}
+             "evaluation_ms": res.timings_ms.get("evaluation", 0.0), "refine_ms": res.timings_ms.get("refine", 0.0),
+             "violation": res.visibility}
         m["total_ms"] = sum(prep.timings_ms.values()) + m["evaluation_ms"] + m["refine_ms"]
         if res.best >= 0 and len(res.shortlist):
             m["chosen_correct"] = bool(ok_cands[res.best])

@@ -36,6 +36,7 @@ from .extractor import KINDS, FPFHExtractor, TwoLevel
 
 MIXERS = ("paa", "nn_residual")
 LOGIT_CLAMP = 30.0
+VIS_DIM = 8                 # 4 numbers per direction (visibility_features)
 
 
 @dataclass
@@ -55,6 +56,9 @@ class Arch:
     geo: bool = True            # distance / normal terms (module docstring)
     hidden: tuple = (64, 16)    # PCP MLP widths after d
     dropout: float = 0.5
+    visibility: bool = False    # free-space channel beside the pooled residual (see visibility_features)
+    vis_margin_factor: float = 2.0   # "clearly in front" = more than this many voxels
+    vis_window: int = 2              # range-image min window of the free-space test
 
     def __post_init__(self):
         self.hidden = tuple(int(h) for h in self.hidden)
@@ -233,6 +237,8 @@ class PairGeometry:
     s2t: Side
     t2s: Side
     t: float
+    vis: Optional[object] = None      # visibility.PairVisibility (range images) or None
+    margin: float = 0.0               # free-space margin (m)
 
 
 @dataclass
@@ -282,7 +288,7 @@ class DeepPENet(nn.Module):
             self.geo_logit = nn.Linear(2, h)
             self.geo_point = nn.Linear(3, d, bias=False)
         layers = []
-        width = d
+        width = d + (VIS_DIM if arch.visibility else 0)
         for hid in arch.hidden:
             layers += [nn.Linear(width, hid), nn.BatchNorm1d(hid), nn.LeakyReLU(0.1), nn.Dropout(arch.dropout)]
             width = hid
@@ -291,8 +297,12 @@ class DeepPENet(nn.Module):
 
     # ---- once per pair ---------------------------------------------------------------------------
     @staticmethod
-    def geometry(src: TwoLevel, tgt: TwoLevel, t: float, k: int, device="cpu", knn: str = "grid") -> PairGeometry:
-        """Tensors and neighbour structures of a pair; independent of the poses and the parameters."""
+    def geometry(src: TwoLevel, tgt: TwoLevel, t: float, k: int, device="cpu", knn: str = "grid",
+                 vis=None, margin: float = 0.0) -> PairGeometry:
+        """Tensors and neighbour structures of a pair; independent of the poses and the parameters.
+
+        ``vis`` (a ``visibility.PairVisibility``) and ``margin`` feed the visibility channel.
+        """
         def T(a):
             return torch.as_tensor(np.asarray(a, dtype=np.float32), device=device)
 
@@ -301,7 +311,7 @@ class DeepPENet(nn.Module):
                         fnorm=T(b.fine_normals), fdesc=T(b.fine_desc),
                         knn=KNN[knn](T(b.fine_xyz), t, k))
 
-        return PairGeometry(s2t=side(src, tgt), t2s=side(tgt, src), t=float(t))
+        return PairGeometry(s2t=side(src, tgt), t2s=side(tgt, src), t=float(t), vis=vis, margin=float(margin))
 
     def _encode_side(self, s: Side) -> SideCode:
         a = self.arch
@@ -465,7 +475,37 @@ class DeepPENet(nn.Module):
         if not pooled:
             return R.new_zeros(len(R))
         G = pooled[0] if len(pooled) == 1 else torch.maximum(pooled[0], pooled[1])
+        if self.arch.visibility:
+            G = torch.cat([G, self.visibility_features(geom, R, t)], 1)
         return self.head(G).squeeze(-1)
+
+    @staticmethod
+    def visibility_features(geom: PairGeometry, R: Tensor, t: Tensor) -> Tensor:
+        """Per pose, the mean over coarse points of each side's per-point free-space channel (B, 8).
+
+        Per point under the pose: is it clearly in front of the other sensor's observed range (a
+        violation), within the margin (agreement), observable at all, and its signed gap in margins
+        (clipped to ±4). Mean-pooled, not max-pooled: a share is the evidence, one noisy point is not.
+        The violation share enters as log1p(100·v)/log(101), so 0.1 % and 5 % are far apart. All zero
+        without range images (no sensor model), which training also shows the network.
+        """
+        B = len(R)
+        out = R.new_zeros(B, VIS_DIM)
+        if geom.vis is None or B == 0:
+            return out
+        Rn = R.detach().cpu().double().numpy()
+        tn = t.detach().cpu().double().numpy()
+        m = max(geom.margin, 1e-9)
+        cols = []
+        for pts, inverse in ((geom.s2t.cxyz, False), (geom.t2s.cxyz, True)):
+            gap, known = geom.vis.point_gaps(pts, Rn, tn, inverse=inverse)
+            n = max(gap.shape[1], 1)
+            kf = known.float()
+            viol = ((gap > m).float() * kf).sum(1) / n
+            agree = ((gap.abs() <= m).float() * kf).sum(1) / n
+            mean_gap = ((gap / m).clamp(-4.0, 4.0) * kf).sum(1) / (4.0 * n)
+            cols += [torch.log1p(100.0 * viol) / math.log(101.0), agree, kf.sum(1) / n, mean_gap]
+        return torch.stack(cols, 1).to(device=R.device, dtype=R.dtype)
 
     @torch.no_grad()
     def predict(self, geom: PairGeometry, R, t, chunk: int = 128, code=None) -> np.ndarray:

@@ -73,8 +73,15 @@ class DeepPEEvaluator(Evaluator):
         with _threads(self.threads, self.device):
             src, tgt = self.extractor.extract(ctx)
         t1 = time.perf_counter()
+        vis, margin = None, 0.0
+        if self.arch.visibility:       # range images of the configured / the clouds' sensor, if any
+            from .. import visibility
+
+            vis = visibility.from_config(ctx, ctx.config, window=self.arch.vis_window)
+            margin = self.arch.vis_margin_factor * ctx.config.voxel_size
         with torch.no_grad(), _threads(self.threads, self.device):
-            geom = self.model.geometry(src, tgt, ctx.config.t, ctx.config.k, self.device)  # k, t: tunable
+            geom = self.model.geometry(src, tgt, ctx.config.t, ctx.config.k, self.device,  # k, t: tunable
+                                       vis=vis, margin=margin)
             code = self.model.encode(geom)
         ctx.cache[key] = (geom, code)
         if timings is not None:

@@ -70,6 +70,7 @@ class Entry:
     points: Optional[np.ndarray] = None
     error: str = ""
     received: float = field(default_factory=time.monotonic)
+    pixels: Optional[np.ndarray] = None     # row/col of each point of an organized cloud
 
 
 @dataclass
@@ -474,7 +475,7 @@ class RegisterNode(Node):
         stamp_ns = int(msg.header.stamp.sec) * 1_000_000_000 + int(msg.header.stamp.nanosec)
         e = Entry(stamp_ns=stamp_ns, frame=msg.header.frame_id, header=msg.header)
         try:
-            e.points = read_xyz(msg)
+            e.points, e.pixels = read_xyz(msg, return_pixels=True)
         except PointCloudError as err:
             e.error = f"{topic}: {err}"
             self._stats["malformed_clouds"] += 1
@@ -606,8 +607,8 @@ class RegisterNode(Node):
         if hyp is not None:
             self._check_frames(pair, hyp)
         try:
-            res = pipe.register(Cloud(points=src.points, frame=src.frame),
-                                Cloud(points=tgt.points, frame=tgt.frame),
+            res = pipe.register(Cloud(points=src.points, frame=src.frame, pixels=src.pixels),
+                                Cloud(points=tgt.points, frame=tgt.frame, pixels=tgt.pixels),
                                 hypotheses=None if hyp is None else hyp.T[None])
         except ValueError as err:
             reason = str(err).splitlines()[0] if str(err) else "cannot register"
@@ -638,7 +639,7 @@ class RegisterNode(Node):
             self._stats["pairs_failed"] += failed
             self._last = dict(latency_ms=(time.monotonic() - pair.formed) * 1e3, confidence=conf,
                               failed=failed, reason=reason, timings=dict(res.timings_ms or {}),
-                              correspondences=int(res.num_correspondences or 0))
+                              correspondences=int(res.num_correspondences or 0), violation=res.visibility)
         if failed:
             self._warn("failed", f"pair at stamp {src.stamp_ns * 1e-9:.3f} failed: {reason}")
 
@@ -657,8 +658,8 @@ class RegisterNode(Node):
             return
         self._check_frames(pair, hyp)
         try:
-            res = pipe.register(Cloud(points=pair.source.points, frame=pair.source.frame),
-                                Cloud(points=pair.target.points, frame=pair.target.frame),
+            res = pipe.register(Cloud(points=pair.source.points, frame=pair.source.frame, pixels=pair.source.pixels),
+                                Cloud(points=pair.target.points, frame=pair.target.frame, pixels=pair.target.pixels),
                                 hypotheses=hyp.T[None])
         except Exception as err:
             reason = f"{type(err).__name__}: {err}".splitlines()[0]
@@ -722,6 +723,8 @@ class RegisterNode(Node):
             kv += [KeyValue(key="last_latency_ms", value=f"{last['latency_ms']:.1f}"),
                    KeyValue(key="last_confidence", value=f"{last['confidence']:.4f}"),
                    KeyValue(key="last_correspondences", value=str(last["correspondences"]))]
+            if last.get("violation") is not None:
+                kv.append(KeyValue(key="last_free_space_violation", value=f"{last['violation']:.4f}"))
             kv += [KeyValue(key=f"time_{k}_ms", value=f"{v:.1f}") for k, v in last["timings"].items()]
         st.values = kv
         arr = DiagnosticArray(status=[st])

@@ -11,7 +11,7 @@ from __future__ import annotations
 from dataclasses import dataclass
 from typing import Any, Dict, Optional, Tuple
 
-from deep_pe_ros.config import DEVICES, EVALUATORS, PRESETS, Config, preset
+from deep_pe_ros.config import DEVICES, EVALUATORS, PRESETS, SENSOR_MODELS, Config, preset
 
 PAIRINGS = ("synchronized", "latest_target")
 
@@ -34,12 +34,12 @@ class Param:
         if self.field is None:
             return self.default
         value = getattr(cfg, self.field)
-        return self.kind(value)
+        return [float(v) for v in value] if self.kind is list else self.kind(value)
 
 
 PARAMS: Tuple[Param, ...] = (
     Param("config", str, "Preset the other pipeline parameters start from; setting it resets "
-          "voxel_size, delta, k, t, lambda and max_correspondences to the preset's values.",
+          "voxel_size, delta, k, t, lambda, max_correspondences and max_violation to the preset's values.",
           field="preset", choices=PRESETS),
     Param("voxel_size", float, "Down-sampling voxel (m); every metric threshold scales with it.",
           field="voxel_size", range=(1e-4, 10.0), preset_derived=True),
@@ -56,6 +56,45 @@ PARAMS: Tuple[Param, ...] = (
           choices=EVALUATORS),
     Param("weights", str, "Deep-PE weights file; empty = the shipped default.", field="weights"),
     Param("device", str, "Torch device for learned evaluators.", field="device", choices=DEVICES),
+    # Free-space (visibility) reasoning: the sensor sits at the cloud frame's origin (REP 103/105
+    # sensor frames) unless sensor_pose says where it is mounted in that frame.
+    Param("sensor_model", str, "Range sensor of the clouds for the free-space test (fsv evaluator, "
+          "visibility Deep-PE models, max_violation): none, pinhole (depth camera), spherical (spinning "
+          "LiDAR); auto = none for ROS clouds.", field="sensor_model", choices=SENSOR_MODELS),
+    Param("sensor_width", int, "Pinhole image width (px); spherical azimuth bins (0 = 360/sensor_h_res_deg).",
+          field="sensor_width", range=(0, 100_000)),
+    Param("sensor_height", int, "Pinhole image height (px); spherical number of beams.", field="sensor_height",
+          range=(0, 100_000)),
+    Param("sensor_fx", float, "Pinhole focal length x (px); 0 = from sensor_hfov_deg.", field="sensor_fx",
+          range=(0.0, 1e6)),
+    Param("sensor_fy", float, "Pinhole focal length y (px); 0 = sensor_fx.", field="sensor_fy", range=(0.0, 1e6)),
+    Param("sensor_cx", float, "Pinhole principal point x (px); < 0 = image centre.", field="sensor_cx",
+          range=(-1.0, 1e6)),
+    Param("sensor_cy", float, "Pinhole principal point y (px); < 0 = image centre.", field="sensor_cy",
+          range=(-1.0, 1e6)),
+    Param("sensor_hfov_deg", float, "Pinhole horizontal field of view (instead of fx); spherical horizontal "
+          "field of view (0 = 360).", field="sensor_hfov_deg", range=(0.0, 360.0)),
+    Param("sensor_vfov_deg", float, "Pinhole vertical field of view (instead of fy).", field="sensor_vfov_deg",
+          range=(0.0, 180.0)),
+    Param("sensor_v_min_deg", float, "Spherical: elevation of the lowest beam.", field="sensor_v_min_deg",
+          range=(-90.0, 90.0)),
+    Param("sensor_v_max_deg", float, "Spherical: elevation of the highest beam.", field="sensor_v_max_deg",
+          range=(-90.0, 90.0)),
+    Param("sensor_h_res_deg", float, "Spherical: azimuth step (used when sensor_width is 0).",
+          field="sensor_h_res_deg", range=(0.0, 360.0)),
+    Param("sensor_min_range", float, "Nearest valid return (m).", field="sensor_min_range", range=(0.0, 1e4)),
+    Param("sensor_max_range", float, "Farthest valid return (m); 0 = unlimited.", field="sensor_max_range",
+          range=(0.0, 1e5)),
+    Param("sensor_pose", list, "Sensor pose in the cloud frame [x, y, z, roll, pitch, yaw] (m, rad); all "
+          "zero = the cloud is in the sensor frame.", field="sensor_pose"),
+    Param("visibility_margin_factor", float, "A point is 'clearly in front' of the observed surface beyond "
+          "this many voxels.", field="visibility_margin_factor", range=(0.01, 100.0)),
+    Param("fsv_weight", float, "fsv evaluator: score = ln(CC) - fsv_weight x violation share.",
+          field="fsv_weight", range=(0.0, 10000.0)),
+    Param("visibility_window", int, "The range image keeps the nearest return in a (2w+1)^2 pixel window "
+          "(conservative at depth edges and between LiDAR rings).", field="visibility_window", range=(0, 5)),
+    Param("max_violation", float, "Fail a pose whose free-space violation share exceeds this (0 = off; needs "
+          "a sensor model).", field="max_violation", range=(0.0, 1.0), preset_derived=True),
     Param("pairing", str, "How clouds are paired: 'synchronized' pairs a source and a target whose stamps "
           "differ by at most sync_slop; 'latest_target' registers every source against the newest target.",
           choices=PAIRINGS, default="synchronized"),
@@ -76,6 +115,7 @@ def descriptor(p: Param):
     from rcl_interfaces.msg import FloatingPointRange, IntegerRange, ParameterDescriptor, ParameterType
 
     types = {float: ParameterType.PARAMETER_DOUBLE, int: ParameterType.PARAMETER_INTEGER,
+             list: ParameterType.PARAMETER_DOUBLE_ARRAY,
              str: ParameterType.PARAMETER_STRING, bool: ParameterType.PARAMETER_BOOL}
     d = ParameterDescriptor(name=p.name, type=types[p.kind], description=p.description,
                             read_only=p.read_only)
@@ -103,8 +143,8 @@ def config_from(values: Dict[str, Any]) -> Config:
     Raises ConfigError "name: reason" like Config.validate().
     """
     name = values.get("config", "indoor")
-    overrides = {p.field: p.kind(values[p.name]) for p in CONFIG_PARAMS
-                 if p.name != "config" and p.name in values}
+    overrides = {p.field: (tuple(float(v) for v in values[p.name]) if p.kind is list else p.kind(values[p.name]))
+                 for p in CONFIG_PARAMS if p.name != "config" and p.name in values}
     return preset(name, **overrides)
 
 

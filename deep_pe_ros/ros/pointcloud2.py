@@ -45,8 +45,11 @@ def _buffer(data) -> memoryview:
 
 
 def read_xyz(msg, fields: Sequence[str] = ("x", "y", "z"), dtype=np.float64,
-             skip_nonfinite: bool = True) -> np.ndarray:
+             skip_nonfinite: bool = True, return_pixels: bool = False):
     """(N, 3) points of a PointCloud2, row-major over (height, width); NaN/Inf points dropped.
+
+    ``return_pixels``: also return the (N, 2) row/column of each kept point in an organized cloud
+    (height > 1), None for an unorganized one — the grid is the cloud's own range image.
 
     Integer fields are cast, not scaled. Raises PointCloudError for anything that is not a usable cloud:
     empty, no x/y/z field, unsupported datatype, a field beyond point_step, row_step smaller
@@ -88,12 +91,18 @@ def read_xyz(msg, fields: Sequence[str] = ("x", "y", "z"), dtype=np.float64,
                           strides=(row_step, point_step))
         out[:, :, i] = view
     pts = out.reshape(-1, len(fields))
+    pixels = None
+    if return_pixels and height > 1:
+        rows, cols = np.divmod(np.arange(height * width), width)
+        pixels = np.stack([rows, cols], 1)
     if skip_nonfinite:
         total = len(pts)
-        pts = pts[np.isfinite(pts).all(axis=1)]
+        keep = np.isfinite(pts).all(axis=1)
+        pts = pts[keep]
+        pixels = pixels[keep] if pixels is not None else None
         if len(pts) == 0:
             raise PointCloudError(f"no finite points (all {total} are NaN/Inf)")
-    return pts
+    return (pts, pixels) if return_pixels else pts
 
 
 def to_pointcloud2(points: np.ndarray, frame_id: str = "", stamp=None):
