@@ -22,9 +22,16 @@ $(STAMP): requirements.txt setup.py
 
 # The node and the demo publisher as two processes over Fast DDS (shared memory, localhost only).
 DEMO_PARAMS ?= --params-file launch_configs/indoor.yaml
+# With the real 3DMatch pair the target is in its (Kinect-like) camera frame: the free-space test
+# gets that camera; the demo moves its sources, so only the target's range image is used.
+REAL_PAIR := $(wildcard ../shared/data/real/3dmatch_demo.npz)
+ifneq ($(REAL_PAIR),)
+DEMO_SENSOR ?= -p sensor_model:=pinhole -p sensor_width:=640 -p sensor_height:=480 -p sensor_fx:=585.0 \
+	-p sensor_fy:=585.0 -p visibility_symmetric:=false
+endif
 demo: setup
 	@export ROS_DOMAIN_ID=$${ROS_DOMAIN_ID:-42} ROS_AUTOMATIC_DISCOVERY_RANGE=LOCALHOST FASTDDS_BUILTIN_TRANSPORTS=SHM; \
-	$(PY) -m deep_pe_ros.ros.node --ros-args $(DEMO_PARAMS) & node=$$!; \
+	$(PY) -m deep_pe_ros.ros.node --ros-args $(DEMO_PARAMS) $(DEMO_SENSOR) & node=$$!; \
 	$(PY) -m deep_pe_ros.ros.demo_publisher --pairs 10 --with-failure; rc=$$?; \
 	kill -INT $$node; wait $$node; exit $$rc
 

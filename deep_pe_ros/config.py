@@ -218,15 +218,15 @@ class Config:
 
 def preset(name: str = "indoor", **overrides: Any) -> Config:
     """Presets: ``indoor`` (3DMatch-like RGB-D fragments, 5 cm) and ``outdoor`` (LiDAR, 30 cm)."""
-    # max_violation: the smallest of 0.5/1/2/5 % that flagged no successful registration of the
-    # validation sets (benchmarks/fsv/gate.md); it only acts when the clouds' sensor model is known.
+    # max_violation: the first of 0.5/1/2/5/10 % at or above twice the largest violation of a successful
+    # validation registration (benchmarks/fsv/gate.md); it only acts when the sensor model is known.
     if name == "indoor":
-        cfg = Config(preset="indoor", voxel_size=0.05, max_violation=0.02)
+        cfg = Config(preset="indoor", voxel_size=0.05, max_violation=0.05)
     elif name == "outdoor":
         # KITTI-style: 1.2 m IRLS threshold (= 4 voxels), wider NMS, bigger consensus sets, 20 power
         # iterations (SC2-PCR's final KITTI configuration); keypoints are capped before matching.
         cfg = Config(preset="outdoor", voxel_size=0.30, refine_factor=4.0, nms_radius_factor=2.0,
-                     k1=40, k2=30, n_pow=20, max_keypoints=8000, d_thr_factor=2.0, max_violation=0.05)
+                     k1=40, k2=30, n_pow=20, max_keypoints=8000, d_thr_factor=2.0, max_violation=0.10)
     else:
         raise ConfigError(f"config: unknown preset {name!r} (use indoor or outdoor)")
     for key, value in overrides.items():

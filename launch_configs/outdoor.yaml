@@ -32,8 +32,9 @@ register_node:
     sensor_pose: [0.0, 0.0, 0.0, 0.0, 0.0, 0.0]   # x y z roll pitch yaw of the sensor in the cloud frame
     visibility_margin_factor: 2.0   # 'clearly in front' = beyond this many voxels
     visibility_window: 2      # range image keeps the nearest return in a (2w+1)^2 window
+    visibility_symmetric: true   # also test the target against the source's range image
     fsv_weight: 100.0         # fsv score = ln(CC) - fsv_weight x violation
-    max_violation: 0.05       # fail poses with a larger free-space violation share (0 = off)
+    max_violation: 0.10       # fail poses with a larger free-space violation share (0 = off)
     pairing: latest_target    # synchronized | latest_target
     sync_slop: 0.05           # s (synchronized pairing only)
     publish_aligned_cloud: false

@@ -121,3 +121,24 @@ def test_bench_fsv_row_and_unavailable_without_sensor(pairs, tmp_path):
     assert "fsv" in recs[0]["methods"] and recs[0]["methods"]["fsv"]["violation"] is not None
     assert "fsv" in recs[1]["unavailable"] and "no sensor model" in recs[1]["unavailable"]["fsv"]
     assert "fsv" in md
+
+
+def test_shipped_visibility_weights_use_the_pair_sensor(pairs):
+    import torch
+
+    from deep_pe_ros.metrics import is_success
+    from deep_pe_ros.model.weights import WEIGHTS_DIR
+
+    path = WEIGHTS_DIR / "deep_pe_indoor_visibility.pt"
+    p, cfg, prep = _prepared(pairs["indoor"][2])
+    vcfg = cfg.replace(evaluator="deep_pe", weights=str(path))
+    pipe = Pipeline(vcfg, warmup=False)
+    assert pipe.evaluator.arch.visibility
+    res = pipe.register(Cloud(p["src"], sensor=p["sensor"]), Cloud(p["tgt"], sensor=p["sensor"]))
+    assert bool(is_success(res.transform, p["T"], "indoor")) and not res.failed
+    geom, _ = pipe.evaluator.prepare(prep.ctx)
+    assert geom.vis is not None and geom.vis.source_image is not None      # both range images (symmetric)
+    T = torch.as_tensor(p["T"], dtype=torch.float32)
+    f = pipe.evaluator.model.visibility_features(geom, T[None, :3, :3], T[None, :3, 3])
+    assert float(f[0, 2]) > 0.05                    # source coarse points observable in the target image
+    assert float(f[0, 0]) < 0.2                     # and barely violating at the true pose

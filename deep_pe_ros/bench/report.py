@@ -104,7 +104,7 @@ def write_report(records: List[dict], opts, out: Path, machine: str, wall_s: flo
     rows = []
     for s in sets:
         recs = by_set[s]
-        for st in STAGES:
+        for st in STAGES + tuple(k for k in ("range_images",) if all(k in r["timings_ms"] for r in recs)):
             v = [r["timings_ms"][st] for r in recs]
             rows.append([s, st, _fmt(np.median(v), 0), _fmt(_pct(v, 90), 0)])
         for m in methods:
@@ -217,7 +217,7 @@ def write_report(records: List[dict], opts, out: Path, machine: str, wall_s: flo
     return text
 
 
-VIOLATION_GATES = (0.005, 0.01, 0.02, 0.05)
+VIOLATION_GATES = (0.005, 0.01, 0.02, 0.05, 0.10)
 
 
 def _violation_section(records, methods, sets, by_set) -> List[str]:

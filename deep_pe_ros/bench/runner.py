@@ -42,12 +42,15 @@ class BenchOptions:
     limit: Optional[int] = None
     extra_weights: Dict[str, str] = field(default_factory=dict)   # row name → Deep-PE weights file
     max_correspondences: Optional[int] = None
+    use_sensor: bool = True          # False: ignore the pair files' sensors (no free-space reasoning)
     progress: bool = True
 
     def signature(self) -> str:
         d = asdict(self)
         for k in ("out", "limit", "progress", "data"):
             d.pop(k)
+        if d["use_sensor"]:          # the default; left out so records of earlier runs still resume
+            d.pop("use_sensor")
         return hashlib.sha1(json.dumps(d, sort_keys=True).encode()).hexdigest()[:12]
 
 
@@ -82,7 +85,7 @@ def _pair_record(pair: dict, set_name: str, opts: BenchOptions, evs: _Evaluators
     cfg = preset(kind, **overrides)
     rec = {"set": set_name, "pair": pair["name"], "kind": kind, "overlap": float(pair.get("overlap", np.nan)),
            "methods": {}, "unavailable": {}}
-    sensor = pair.get("sensor") or None
+    sensor = (pair.get("sensor") or None) if opts.use_sensor else None
     prep = prepare(Cloud(pair["src"], sensor=sensor), Cloud(pair["tgt"], sensor=sensor), cfg,
                    need_knn="fs_tcd" in evs.rows)
     t0 = time.perf_counter()
@@ -233,6 +236,8 @@ def add_cli(subparsers) -> None:
     p.add_argument("--extra-weights", action="append", default=[], metavar="NAME=FILE",
                    help="an extra Deep-PE row with other weights (ablations); repeatable")
     p.add_argument("--max-correspondences", type=int, help="override the presets' correspondence cap")
+    p.add_argument("--no-sensor", action="store_true",
+                   help="ignore the sensor recorded in the pair files (fsv unavailable, no visibility channel)")
     p.add_argument("--quiet", action="store_true", help="no progress bar")
     p.add_argument("--out", required=True, help="output directory")
     p.set_defaults(func=run_cli)
@@ -250,6 +255,6 @@ def run_cli(args) -> int:
                         peers=[p for p in args.peers.split(",") if p], delta=args.delta,
                         lambdas=_floats(args.lambdas), deltas=_floats(args.deltas), limit=args.limit,
                         extra_weights=extra, max_correspondences=args.max_correspondences,
-                        progress=not args.quiet)
+                        use_sensor=not args.no_sensor, progress=not args.quiet)
     print(run_bench(opts))
     return 0

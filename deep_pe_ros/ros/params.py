@@ -89,6 +89,8 @@ PARAMS: Tuple[Param, ...] = (
           "zero = the cloud is in the sensor frame.", field="sensor_pose"),
     Param("visibility_margin_factor", float, "A point is 'clearly in front' of the observed surface beyond "
           "this many voxels.", field="visibility_margin_factor", range=(0.01, 100.0)),
+    Param("visibility_symmetric", bool, "Also test the target against the source's range image under the "
+          "inverse pose; turn off when the source is not in its sensor frame.", field="visibility_symmetric"),
     Param("fsv_weight", float, "fsv evaluator: score = ln(CC) - fsv_weight x violation share.",
           field="fsv_weight", range=(0.0, 10000.0)),
     Param("visibility_window", int, "The range image keeps the nearest return in a (2w+1)^2 pixel window "
