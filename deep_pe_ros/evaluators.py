@@ -7,6 +7,7 @@ the network.
 
 from __future__ import annotations
 
+import time
 from dataclasses import dataclass, field
 from typing import Callable, Dict, Optional
 
@@ -170,8 +171,6 @@ class FSV(Evaluator):
             raise EvaluatorUnavailable("fsv: needs a sensor model (sensor_model is 'none')")
 
     def score(self, candidates, ctx):
-        import time
-
         from . import visibility
 
         cfg = ctx.config

@@ -120,7 +120,8 @@ def test_bench_fsv_row_and_unavailable_without_sensor(pairs, tmp_path):
     recs = [json.loads(line) for line in (tmp_path / "out" / "records.jsonl").read_text().splitlines()]
     assert "fsv" in recs[0]["methods"] and recs[0]["methods"]["fsv"]["violation"] is not None
     assert "fsv" in recs[1]["unavailable"] and "no sensor model" in recs[1]["unavailable"]["fsv"]
-    assert "fsv" in md
+    assert "fsv" in md and "max_violation gate" in md
+    assert (tmp_path / "out" / "violation_of_chosen_pose.png").exists()
 
 
 def test_shipped_visibility_weights_use_the_pair_sensor(pairs):

@@ -149,7 +149,12 @@ def write_report(records: List[dict], opts, out: Path, machine: str, wall_s: flo
                "No evaluator with a confidence ran (Deep-PE unavailable), so there is no FSRR table.", ""]
 
     # --- free-space violation gate ------------------------------------------------------------------------
-    md += _violation_section(records, methods, sets, by_set)
+    vis_md = _violation_section(records, methods, sets, by_set)
+    if vis_md:
+        method = "deep_pe" if "deep_pe" in methods else methods[0]
+        if _plot_violation(out / "violation_of_chosen_pose.png", records, method):
+            vis_md += [f"![violation of the chosen pose ({method})](violation_of_chosen_pose.png)", ""]
+    md += vis_md
 
     # --- RR vs δ -----------------------------------------------------------------------------------------------
     rows = []
@@ -287,6 +292,42 @@ def _plot_ir(path: Path, labels, counts, curves) -> None:
     fig.tight_layout()
     fig.savefig(path)
     plt.close(fig)
+
+
+def _plot_violation(path: Path, records: List[dict], method: str) -> bool:
+    """Histogram (log x) of the chosen pose's violation: successes vs failure scenes, sets pooled."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    groups = {"successful registrations": [], "failure scenes (no correct candidate)": []}
+    for r in records:
+        m = r["methods"].get(method, {})
+        if m.get("violation") is None:
+            continue
+        if m["success"]:
+            groups["successful registrations"].append(m["violation"])
+        elif not r["oracle"]:
+            groups["failure scenes (no correct candidate)"].append(m["violation"])
+    if not any(groups.values()):
+        return False
+    floor = 1e-4
+    bins = np.logspace(-4, 0, 33)
+    fig, ax = plt.subplots(figsize=(7, 3.6), dpi=110)
+    for label, v in groups.items():
+        if v:
+            ax.hist(np.clip(v, floor, 1.0), bins=bins, alpha=0.6, label=f"{label} (n={len(v)})")
+    for g in VIOLATION_GATES:
+        ax.axvline(g, color="k", linewidth=0.6, linestyle=":")
+    ax.set_xscale("log")
+    ax.set_xlabel(f"free-space violation of the chosen pose ({method}; 0 drawn at 1e-4; dotted: gates)")
+    ax.set_ylabel("pairs")
+    ax.legend(fontsize=8)
+    fig.tight_layout()
+    fig.savefig(path)
+    plt.close(fig)
+    return True
 
 
 def _plot_fsrr(path: Path, rows: List[dict]) -> None:

@@ -352,7 +352,7 @@ class RegisterNode(Node):
         self.add_post_set_parameters_callback(self._apply_parameters)
         self.get_logger().info(
             f"ready: evaluator={self._cfg.evaluator} config={self._cfg.preset} "
-            f"voxel={self._cfg.voxel_size:g} m pairing={values['pairing']} "
+            f"voxel={self._cfg.voxel_size:g} m sensor={self._cfg.sensor_model} pairing={values['pairing']} "
             f"qos={'reliable' if values['reliable_qos'] else 'best_effort'}")
 
     # ---------------------------------------------------------------- parameters
