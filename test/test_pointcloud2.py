@@ -90,6 +90,12 @@ def test_organized_cloud_with_row_padding_and_nans():
     np.testing.assert_array_equal(got, np.array(rows, dtype=np.float64)[keep])
     # Keeping non-finite points preserves the full row-major grid.
     assert read_xyz(msg, skip_nonfinite=False).shape == (h * w, 3)
+    # The grid position of each kept point (the organized cloud's own range image).
+    pts, pixels = read_xyz(msg, return_pixels=True)
+    np.testing.assert_array_equal(pts, got)
+    np.testing.assert_array_equal(pixels, np.array([divmod(i, w) for i in keep]))
+    flat = pack_cloud(rows[:4], xyz_fields(FLOAT32, 4), point_step=12, height=1)
+    assert read_xyz(flat, return_pixels=True)[1] is None       # unorganized: no grid
 
 
 def test_big_endian_organized_float64():
