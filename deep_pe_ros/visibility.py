@@ -228,6 +228,9 @@ class RangeImage:
             rc = torch.as_tensor(np.asarray(pixels, np.int64).reshape(-1, 2))
             if len(rc) != len(pts):
                 raise SensorError(f"pixels: {len(rc)} rows for {len(pts)} points")
+            if len(rc) and (int(rc[:, 0].max()) >= H or int(rc[:, 1].max()) >= W):
+                pixels = None        # the cloud's grid is not the sensor model's: project instead
+        if pixels is not None:
             row, col = rc[:, 0], rc[:, 1]
             ok = torch.isfinite(rng) & (rng > 0) & (row >= 0) & (row < H) & (col >= 0) & (col < W)
         raw = torch.full((H * W,), float("inf"), dtype=torch.float32)

@@ -80,6 +80,16 @@ def test_organized_pixels_give_the_range_image_directly():
     assert direct.raw.numpy()[pixels[5, 0], pixels[5, 1]] == pytest.approx(1.5)
     with pytest.raises(vis.SensorError):
         vis.RangeImage.build(pts, CAM, pixels=pixels[:-1])
+    # A grid larger than the configured sensor is not its range image: the points are projected instead.
+    projected = vis.RangeImage.build(pts, CAM, window=0)
+    other = vis.RangeImage.build(pts, CAM, window=0, pixels=pixels * 2)
+    assert torch_equal(other.raw, projected.raw)
+
+
+def torch_equal(a, b) -> bool:
+    import torch
+
+    return bool(torch.equal(a, b))
 
 
 # --- a raycast synthetic pair: a box room with a pillar, seen by two depth cameras ---------------
