@@ -182,3 +182,40 @@ def test_cli_arguments():
     assert (args.data, args.val, args.out, args.epochs, args.ablation, args.loss, args.seed) == \
         ("D", "V", "o.pt", 3, "nn_residual", "bce", 0)
     assert args.func is tr.run_cli and args.resume is None
+
+
+@pytest.fixture(scope="module")
+def sensor_pair_dirs(pair_dirs, tmp_path_factory):
+    """The same pairs, recording an all-round LiDAR at each cloud's origin (so range images exist)."""
+    import json
+
+    root, _ = pair_dirs
+    out = tmp_path_factory.mktemp("sensor_pairs")
+    lidar = {"model": "spherical", "rows": 32, "v_fov_deg": [-89.0, 89.0], "h_res_deg": 2.0}
+    for split in ("train", "val"):
+        (out / split).mkdir()
+        for f in sorted((root / split).glob("*.npz")):
+            z = dict(np.load(f, allow_pickle=False))
+            z["sensor"] = np.array(json.dumps(lidar))
+            np.savez(out / split / f.name, **z)
+    return out, tmp_path_factory.mktemp("sensor_cache")
+
+
+def test_visibility_training_caches_range_images_and_fine_tunes(pair_dirs, sensor_pair_dirs, tmp_path):
+    root, cache = sensor_pair_dirs
+    args = dict(epochs=1, seed=1, progress=False, cache_dir=cache, workers=1, max_steps_per_epoch=2,
+                log=lambda m: None)
+    vis = tr.train(root / "train", root / "val", tmp_path / "v.pt", arch={**SMALL, "visibility": True}, **args)
+    net, _ = W.load_weights(vis["out"])
+    assert net.arch.visibility and np.isfinite(vis["history"][0]["loss"])
+    sidecars = sorted(cache.glob("*.vis.npz"))
+    assert len(sidecars) == 4                                  # 3 training + 1 validation pair
+    pv = tr.load_range_images(sidecars[0].with_name(sidecars[0].name.replace(".vis.npz", ".npz")), 2)
+    assert pv is not None and pv.target_image.coverage > 0.05
+    # Fine-tuning a plain model into a visibility one (pairs without a sensor simply get no images).
+    plain = _run(pair_dirs, tmp_path / "plain.pt", epochs=1)
+    ft = tr.train(root / "train", root / "val", tmp_path / "ft.pt", init=plain["out"], arch={"visibility": True},
+                  **args)
+    net, meta = W.load_weights(ft["out"])
+    assert net.arch.visibility and net.arch.d == 32 and meta["init"] == str(plain["out"])
+    assert tr.save_range_images(next((pair_dirs[0] / "train").glob("*.npz")), tmp_path / "x.vis.npz") is False
