@@ -16,7 +16,7 @@ from __future__ import annotations
 from dataclasses import dataclass
 from functools import lru_cache
 from pathlib import Path
-from typing import Dict, Iterable, Iterator, Optional, Tuple, Union
+from typing import Dict, Iterable, Iterator, List, Optional, Tuple, Union
 
 import numpy as np
 
@@ -277,34 +277,41 @@ def poses_from_messages(items: Iterable[Tuple[object, str]]) -> PoseTrack:
     return PoseTrack(np.asarray(stamps, np.int64), np.stack(Ts), frame=frame, child_frame=child)
 
 
-def _numeric_rows(path: Path) -> np.ndarray:
-    rows = []
+def _pose_rows(path: Path) -> List[List[str]]:
+    """The number tokens of a poses file, one list per data row (comments and blank lines skipped),
+    checked to be numbers and to have one width. Read once: the tokens keep TUM stamps exact.
+    """
+    if not path.is_file():
+        raise BagError(f"{path}: no such file")
     try:
         text = path.read_text()
     except (OSError, UnicodeDecodeError) as exc:
         raise BagError(f"{path}: cannot read poses ({_one_line(exc)})") from None
+    rows = []
     for n, line in enumerate(text.splitlines(), 1):
         line = line.split("#", 1)[0].replace(",", " ").strip()
         if not line:
             continue
+        tokens = line.split()
         try:
-            rows.append([float(v) for v in line.split()])
+            [float(v) for v in tokens]
         except ValueError:
             raise BagError(f"{path}:{n}: not a row of numbers: {line[:60]!r}") from None
+        rows.append(tokens)
     if not rows:
         raise BagError(f"{path}: no poses")
     widths = {len(r) for r in rows}
     if len(widths) != 1:
         raise BagError(f"{path}: rows have different lengths {sorted(widths)}")
-    return np.asarray(rows, dtype=np.float64)
+    return rows
 
 
-def load_kitti(path: PathLike) -> IndexedPoses:
-    """KITTI odometry poses: one row of 12 numbers (row-major 3×4 sensor-to-world) per scan."""
-    path = Path(path)
-    if not path.is_file():
-        raise BagError(f"{path}: no such file")
-    a = _numeric_rows(path)
+def _numbers(rows: List[List[str]]) -> np.ndarray:
+    return np.array([[float(v) for v in r] for r in rows], dtype=np.float64)
+
+
+def _kitti(path: Path, rows: List[List[str]]) -> IndexedPoses:
+    a = _numbers(rows)
     if a.shape[1] != 12:
         raise BagError(f"{path}: KITTI poses need 12 numbers per row, got {a.shape[1]}")
     T = np.tile(np.eye(4), (len(a), 1, 1))
@@ -312,39 +319,40 @@ def load_kitti(path: PathLike) -> IndexedPoses:
     return IndexedPoses(T)
 
 
+def _tum(path: Path, rows: List[List[str]], frame: str) -> PoseTrack:
+    a = _numbers(rows)
+    if a.shape[1] != 8:
+        raise BagError(f"{path}: TUM poses need 8 numbers per row (t x y z qx qy qz qw), got {a.shape[1]}")
+    # Stamps from their text, so nanoseconds survive (float64 epoch seconds keep ~0.1 µs).
+    stamps = [parse_stamp(r[0]) for r in rows]
+    T = _make_T(a[:, 1:4], quat_to_matrix(a[:, 4:8]))
+    return PoseTrack(np.asarray(stamps, np.int64), T, frame=frame)
+
+
+def load_kitti(path: PathLike) -> IndexedPoses:
+    """KITTI odometry poses: one row of 12 numbers (row-major 3×4 sensor-to-world) per scan."""
+    path = Path(path)
+    return _kitti(path, _pose_rows(path))
+
+
 def load_tum(path: PathLike, frame: str = "") -> PoseTrack:
     """TUM trajectory: ``timestamp tx ty tz qx qy qz qw`` per row (timestamp in seconds)."""
     path = Path(path)
-    if not path.is_file():
-        raise BagError(f"{path}: no such file")
-    a = _numeric_rows(path)
-    if a.shape[1] != 8:
-        raise BagError(f"{path}: TUM poses need 8 numbers per row (t x y z qx qy qz qw), got {a.shape[1]}")
-    # Re-read the stamps as text so nanoseconds survive (float64 epoch seconds keep ~0.1 µs).
-    stamps = []
-    for line in path.read_text().splitlines():
-        line = line.split("#", 1)[0].replace(",", " ").strip()
-        if line:
-            stamps.append(parse_stamp(line.split()[0]))
-    T = _make_T(a[:, 1:4], quat_to_matrix(a[:, 4:8]))
-    return PoseTrack(np.asarray(stamps, np.int64), T, frame=frame)
+    return _tum(path, _pose_rows(path), frame)
 
 
 def load_poses(path: PathLike, fmt: str = "auto", frame: str = "") -> Union[PoseTrack, IndexedPoses]:
     """A poses file: ``kitti`` (12 numbers a row), ``tum`` (8), or ``auto`` by the row length."""
     path = Path(path)
+    if fmt not in ("auto", "kitti", "tum"):
+        raise BagError(f"poses format: unknown {fmt!r} (use auto, kitti or tum)")
+    rows = _pose_rows(path)
     if fmt == "auto":
-        if not path.is_file():
-            raise BagError(f"{path}: no such file")
-        width = _numeric_rows(path).shape[1]
+        width = len(rows[0])
         fmt = {12: "kitti", 8: "tum"}.get(width, "")
         if not fmt:
             raise BagError(f"{path}: {width} numbers per row is neither KITTI (12) nor TUM (8)")
-    if fmt == "kitti":
-        return load_kitti(path)
-    if fmt == "tum":
-        return load_tum(path, frame)
-    raise BagError(f"poses format: unknown {fmt!r} (use auto, kitti or tum)")
+    return _kitti(path, rows) if fmt == "kitti" else _tum(path, rows, frame)
 
 
 def save_kitti(path: PathLike, T: np.ndarray) -> None:

@@ -15,26 +15,27 @@ from typing import List, Optional
 
 import numpy as np
 
-from .config import EVALUATORS, PRESETS, ConfigError, preset
+from .config import EVALUATORS, PRESETS, Config, ConfigError, preset
 
 EXIT_USAGE = 2
 
-# Config fields of the sensor model, one CLI flag each (--sensor-model, --sensor-width, ...).
+# Config fields of the sensor model, one CLI flag each (--sensor-model, --sensor-width, ...), typed like
+# the field; a flag left out keeps the preset's value.
 SENSOR_FLAGS = (
-    ("sensor_model", str, "auto", "auto (the cloud file's own, e.g. pair files) | none | pinhole | spherical"),
-    ("sensor_width", int, 0, "pinhole pixels / spherical azimuth bins"),
-    ("sensor_height", int, 0, "pinhole pixels / spherical beams"),
-    ("sensor_fx", float, 0.0, "pinhole focal length x (px)"),
-    ("sensor_fy", float, 0.0, "pinhole focal length y (px)"),
-    ("sensor_cx", float, -1.0, "pinhole principal point x (px; default centre)"),
-    ("sensor_cy", float, -1.0, "pinhole principal point y (px; default centre)"),
-    ("sensor_hfov_deg", float, 0.0, "pinhole horizontal FoV instead of fx; spherical horizontal FoV (360)"),
-    ("sensor_vfov_deg", float, 0.0, "pinhole vertical FoV instead of fy"),
-    ("sensor_v_min_deg", float, -24.9, "spherical lowest beam elevation"),
-    ("sensor_v_max_deg", float, 2.0, "spherical highest beam elevation"),
-    ("sensor_h_res_deg", float, 0.0, "spherical azimuth step (when --sensor-width is not given)"),
-    ("sensor_min_range", float, 0.0, "nearest valid return (m)"),
-    ("sensor_max_range", float, 0.0, "farthest valid return (m; 0 = unlimited)"),
+    ("sensor_model", "auto (the cloud file's own, e.g. pair files) | none | pinhole | spherical"),
+    ("sensor_width", "pinhole pixels / spherical azimuth bins"),
+    ("sensor_height", "pinhole pixels / spherical beams"),
+    ("sensor_fx", "pinhole focal length x (px)"),
+    ("sensor_fy", "pinhole focal length y (px)"),
+    ("sensor_cx", "pinhole principal point x (px; default centre)"),
+    ("sensor_cy", "pinhole principal point y (px; default centre)"),
+    ("sensor_hfov_deg", "pinhole horizontal FoV instead of fx; spherical horizontal FoV (360)"),
+    ("sensor_vfov_deg", "pinhole vertical FoV instead of fy"),
+    ("sensor_v_min_deg", "spherical lowest beam elevation"),
+    ("sensor_v_max_deg", "spherical highest beam elevation"),
+    ("sensor_h_res_deg", "spherical azimuth step (when --sensor-width is not given)"),
+    ("sensor_min_range", "nearest valid return (m)"),
+    ("sensor_max_range", "farthest valid return (m; 0 = unlimited)"),
 )
 
 # Subcommands that live in their own modules: (module, help). Each module has add_cli(sub) / run_cli(args).
@@ -87,8 +88,10 @@ def _add_register(sub) -> None:
     p.add_argument("--device", choices=("auto", "cpu", "cuda"), help="torch device (default auto)")
     p.add_argument("--gt", help="ground truth 4x4 (text or .npy) mapping SRC into TGT's frame")
     g = p.add_argument_group("sensor model (free-space test of --evaluator fsv and visibility Deep-PE models)")
-    for name, kind, default, text in SENSOR_FLAGS:
-        g.add_argument("--" + name.replace("_", "-"), dest=name, type=kind, default=None, help=text)
+    defaults = Config()
+    for name, text in SENSOR_FLAGS:
+        g.add_argument("--" + name.replace("_", "-"), dest=name, type=type(getattr(defaults, name)), default=None,
+                       help=text)
     p.add_argument("--json", action="store_true", help="print one JSON object")
     p.set_defaults(func=_run_register)
 
@@ -98,7 +101,7 @@ def _run_register(args) -> int:
     from .metrics import is_success, pose_errors
     from .pipeline import Pipeline
 
-    sensor = {name: getattr(args, name, None) for name, *_ in SENSOR_FLAGS}
+    sensor = {name: getattr(args, name, None) for name, _ in SENSOR_FLAGS}
     cfg = preset(args.config, voxel_size=args.voxel_size, evaluator=args.evaluator, delta=args.delta,
                  lambda_=args.lam, max_correspondences=args.max_correspondences, weights=args.weights,
                  device=args.device, **sensor)

@@ -16,18 +16,22 @@ class CloudError(ValueError):
     """A cloud that cannot be used (missing, unknown format, empty, degenerate)."""
 
 
-def clean(points: np.ndarray, what: str = "cloud") -> np.ndarray:
-    """Keep finite rows of an (N, ≥3) array as float32 xyz; refuse empty or degenerate clouds."""
+def clean(points: np.ndarray, what: str = "cloud", return_mask: bool = False):
+    """Keep finite rows of an (N, ≥3) array as float32 xyz; refuse empty or degenerate clouds.
+
+    ``return_mask``: also return which input rows were kept (to carry per-point data along).
+    """
     pts = np.asarray(points)
     if pts.ndim != 2 or pts.shape[1] < 3:
         raise CloudError(f"{what}: expected an N×3 array (or more columns), got shape {pts.shape}")
     if not np.issubdtype(pts.dtype, np.number):
         raise CloudError(f"{what}: point array is not numeric ({pts.dtype})")
     pts = pts[:, :3].astype(np.float64, copy=False)
-    pts = pts[np.isfinite(pts).all(axis=1)]
+    keep = np.isfinite(pts).all(axis=1)
+    pts = pts[keep]
     if len(pts) == 0:
         raise CloudError(f"{what}: no finite points")
-    return pts.astype(np.float32)
+    return (pts.astype(np.float32), keep) if return_mask else pts.astype(np.float32)
 
 
 def check_extent(points: np.ndarray, voxel_size: float, what: str = "cloud") -> None:

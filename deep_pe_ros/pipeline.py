@@ -26,13 +26,10 @@ CloudLike = Union[Cloud, np.ndarray]
 
 def _as_cloud(c: CloudLike, what: str) -> Cloud:
     if isinstance(c, Cloud):
-        pixels = c.pixels
-        if pixels is not None:       # keep the grid rows of the points that survive cleaning
-            pts = np.asarray(c.points)
-            keep = np.isfinite(pts[:, :3]).all(axis=1) if pts.ndim == 2 and pts.shape[1] >= 3 else None
-            pixels = np.asarray(pixels)[keep] if keep is not None and len(pixels) == len(pts) else None
-        return Cloud(points=clean(c.points, what), frame=c.frame, viewpoint=c.viewpoint, sensor=c.sensor,
-                     pixels=pixels)
+        pts, keep = clean(c.points, what, return_mask=True)
+        pixels = c.pixels            # the grid rows of the points that survive cleaning
+        pixels = np.asarray(pixels)[keep] if pixels is not None and len(pixels) == len(keep) else None
+        return Cloud(points=pts, frame=c.frame, viewpoint=c.viewpoint, sensor=c.sensor, pixels=pixels)
     return Cloud(points=clean(c, what))
 
 
@@ -144,8 +141,6 @@ def select(prep: Prepared, evaluator: Evaluator, config: Optional[Config] = None
 
 def chosen_violation(ctx: PairContext, cfg: Config, T: np.ndarray) -> Optional[float]:
     """Free-space violation share of pose T when a sensor model is known (else None)."""
-    if cfg.sensor_model == "none":
-        return None
     pv = visibility.from_config(ctx, cfg)
     if pv is None:
         return None

@@ -209,8 +209,6 @@ def save_range_images(pair_path: Path, out: Path) -> bool:
 
 def load_range_images(cache_path: Path, window: int):
     """The PairVisibility (range images only) saved beside a cache file, or None."""
-    import torch
-
     from . import visibility
 
     f = _vis_path(Path(cache_path))
@@ -218,13 +216,9 @@ def load_range_images(cache_path: Path, window: int):
         return None
     z = np.load(f, allow_pickle=False)
     model = visibility.sensor_from_dict(json.loads(str(z["sensor"])))
-
-    def image(raw):
-        raw = torch.as_tensor(raw)
-        return visibility.RangeImage(model, visibility._window_min(raw, window, visibility._wraps(model)), raw)
-
-    return visibility.PairVisibility(target_image=image(z["tgt_raw"]), source_points=np.zeros((0, 3)),
-                                     source_image=image(z["src_raw"]))
+    return visibility.PairVisibility(target_image=visibility.RangeImage.from_raw(z["tgt_raw"], model, window),
+                                     source_points=np.zeros((0, 3)),
+                                     source_image=visibility.RangeImage.from_raw(z["src_raw"], model, window))
 
 
 def _cache_name(path: Path, extractor, voxel) -> str:

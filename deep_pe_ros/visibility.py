@@ -235,7 +235,12 @@ class RangeImage:
             ok = torch.isfinite(rng) & (rng > 0) & (row >= 0) & (row < H) & (col >= 0) & (col < W)
         raw = torch.full((H * W,), float("inf"), dtype=torch.float32)
         raw = raw.scatter_reduce(0, (row * W + col)[ok], rng[ok].float(), "amin")
-        raw = raw.view(H, W)
+        return cls.from_raw(raw.view(H, W), sensor, window)
+
+    @classmethod
+    def from_raw(cls, raw, sensor: SensorModel, window: int = 1) -> "RangeImage":
+        """From a per-pixel nearest-return image (e.g. one saved with the training cache)."""
+        raw = torch.as_tensor(raw, dtype=torch.float32)
         return cls(sensor=sensor, ranges=_window_min(raw, int(window), wrap=_wraps(sensor)), raw=raw)
 
     @property

@@ -6,6 +6,7 @@ import math
 
 import numpy as np
 import pytest
+import torch
 
 from deep_pe_ros import visibility as vis
 from deep_pe_ros.config import ConfigError, preset
@@ -63,8 +64,6 @@ def test_range_image_of_a_plane_and_signed_gaps():
 def test_window_min_is_conservative_and_wraps_for_a_full_circle():
     raw = np.full((3, 6), 5.0, np.float32)
     raw[1, 0] = 1.0
-    import torch
-
     out = vis._window_min(torch.as_tensor(raw), 1, wrap=True).numpy()
     assert out[0, 5] == 1.0 and out[2, 1] == 1.0 and out[1, 3] == 5.0   # column 5 neighbours column 0
     out = vis._window_min(torch.as_tensor(raw), 1, wrap=False).numpy()
@@ -83,13 +82,7 @@ def test_organized_pixels_give_the_range_image_directly():
     # A grid larger than the configured sensor is not its range image: the points are projected instead.
     projected = vis.RangeImage.build(pts, CAM, window=0)
     other = vis.RangeImage.build(pts, CAM, window=0, pixels=pixels * 2)
-    assert torch_equal(other.raw, projected.raw)
-
-
-def torch_equal(a, b) -> bool:
-    import torch
-
-    return bool(torch.equal(a, b))
+    assert torch.equal(other.raw, projected.raw)
 
 
 # --- a raycast synthetic pair: a box room with a pillar, seen by two depth cameras ---------------
