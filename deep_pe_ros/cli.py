@@ -85,6 +85,8 @@ def _add_register(sub) -> None:
     p.add_argument("--lambda", dest="lam", type=float, help="failure threshold on the confidence [0, 1]")
     p.add_argument("--max-correspondences", type=int, help="cap on putative correspondences")
     p.add_argument("--weights", help="Deep-PE weights file (default: the shipped one)")
+    p.add_argument("--calibration", help="Deep-PE trust head: auto (default: the one fitted for the weights), "
+                   "none (raw network confidence) or a .trust.json file")
     p.add_argument("--device", choices=("auto", "cpu", "cuda"), help="torch device (default auto)")
     p.add_argument("--gt", help="ground truth 4x4 (text or .npy) mapping SRC into TGT's frame")
     g = p.add_argument_group("sensor model (free-space test of --evaluator fsv and visibility Deep-PE models)")
@@ -104,7 +106,7 @@ def _run_register(args) -> int:
     sensor = {name: getattr(args, name, None) for name, _ in SENSOR_FLAGS}
     cfg = preset(args.config, voxel_size=args.voxel_size, evaluator=args.evaluator, delta=args.delta,
                  lambda_=args.lam, max_correspondences=args.max_correspondences, weights=args.weights,
-                 device=args.device, **sensor)
+                 calibration=args.calibration, device=args.device, **sensor)
     gt = load_matrix(args.gt) if args.gt else None
     src = load(args.src)
     tgt = load(args.tgt)
@@ -123,9 +125,14 @@ def _run_register(args) -> int:
         out["reason"] = res.reason
     if res.visibility is not None:
         out["violation"] = res.visibility
+    if res.raw_confidence is not None:
+        out["network_confidence"] = res.raw_confidence
+    if res.support is not None:
+        out["support"] = res.support
     if gt is not None:
         rre, rte = pose_errors(res.transform, gt)
-        out.update(rre_deg=float(rre), rte_m=float(rte), success=bool(is_success(res.transform, gt, cfg.preset)))
+        out.update(rre_deg=float(rre), rte_m=float(rte), success=bool(is_success(res.transform, gt, cfg.preset,
+                                                                                voxel=cfg.voxel_size)))
     if args.json:
         print(json.dumps(out))
         return 0

@@ -15,7 +15,7 @@ from typing import Any, Optional
 EVALUATORS = ("cc", "mae", "mse", "fs_tcd", "fsv", "deep_pe")
 SENSOR_MODELS = ("auto", "none", "pinhole", "spherical")
 DEVICES = ("auto", "cpu", "cuda")
-PRESETS = ("indoor", "outdoor")
+PRESETS = ("indoor", "outdoor", "object")
 
 
 class ConfigError(ValueError):
@@ -60,6 +60,7 @@ class Config:
     fs_tcd_sigma_factor: float = 1.0
     min_inliers: int = 3
     weights: str = ""
+    calibration: str = "auto"           # trust head: auto = the one fitted for the weights, none = raw network
     device: str = "auto"
     seed: int = 0
     # --- sensor model (free-space / visibility reasoning; the sensor sits at the cloud frame origin
@@ -180,6 +181,7 @@ class Config:
         need(math.isfinite(self.voxel_size) and self.voxel_size > 0, "voxel_size", "must be > 0")
         need(self.evaluator in EVALUATORS, "evaluator", f"must be one of {', '.join(EVALUATORS)}")
         need(self.device in DEVICES, "device", f"must be one of {', '.join(DEVICES)}")
+        need(isinstance(self.calibration, str), "calibration", "must be auto, none or a trust-head file")
         need(0.0 < self.delta <= 1.0, "delta", "must be in (0, 1]")
         need(0.0 <= self.lambda_ <= 1.0, "lambda", "must be in [0, 1]")
         need(1 <= self.k <= 128, "k", "must be in [1, 128]")
@@ -217,7 +219,9 @@ class Config:
 
 
 def preset(name: str = "indoor", **overrides: Any) -> Config:
-    """Presets: ``indoor`` (3DMatch-like RGB-D fragments, 5 cm) and ``outdoor`` (LiDAR, 30 cm)."""
+    """Presets: ``indoor`` (3DMatch-like RGB-D fragments, 5 cm), ``outdoor`` (LiDAR, 30 cm) and ``object``
+    (hand-held / turntable range scans of one object, 2 mm: the indoor rules at the object's voxel).
+    """
     # max_violation: the first of 0.5/1/2/5/10 % at or above twice the largest violation of a successful
     # validation registration (benchmarks/fsv/gate.md); it only acts when the sensor model is known.
     if name == "indoor":
@@ -227,8 +231,11 @@ def preset(name: str = "indoor", **overrides: Any) -> Config:
         # iterations (SC2-PCR's final KITTI configuration); keypoints are capped before matching.
         cfg = Config(preset="outdoor", voxel_size=0.30, refine_factor=4.0, nms_radius_factor=2.0,
                      k1=40, k2=30, n_pow=20, max_keypoints=8000, d_thr_factor=2.0, max_violation=0.10)
+    elif name == "object":
+        # Every threshold is a multiple of the voxel, so an object scan is the indoor pipeline at 2 mm.
+        cfg = Config(preset="object", voxel_size=0.002, max_violation=0.05)
     else:
-        raise ConfigError(f"config: unknown preset {name!r} (use indoor or outdoor)")
+        raise ConfigError(f"config: unknown preset {name!r} (use {', '.join(PRESETS)})")
     for key, value in overrides.items():
         if value is None:
             continue

@@ -18,11 +18,20 @@ class SuccessThresholds:
 
 # 3DMatch / 3DLoMatch and KITTI protocols (strict inequalities).
 THRESHOLDS = {"indoor": SuccessThresholds(15.0, 0.30), "outdoor": SuccessThresholds(5.0, 0.60)}
+# Objects: the 3DMatch rule scaled to the object's voxel (0.3 m = 6 voxels of 5 cm), i.e. 15° and 6 voxels.
+OBJECT_RRE_DEG = 15.0
+OBJECT_RTE_VOXELS = 6.0
+OBJECT_VOXEL = 0.002
+KINDS = ("indoor", "outdoor", "object")
 
 
-def thresholds_for(kind: str) -> SuccessThresholds:
+def thresholds_for(kind: str, voxel: Optional[float] = None) -> SuccessThresholds:
+    """Success rule of a data kind; ``object`` needs the pair's voxel (default 2 mm)."""
+    if kind == "object":
+        v = OBJECT_VOXEL if voxel is None or not np.isfinite(voxel) or voxel <= 0 else float(voxel)
+        return SuccessThresholds(OBJECT_RRE_DEG, OBJECT_RTE_VOXELS * v)
     if kind not in THRESHOLDS:
-        raise ValueError(f"kind: unknown {kind!r} (use {', '.join(THRESHOLDS)})")
+        raise ValueError(f"kind: unknown {kind!r} (use {', '.join(KINDS)})")
     return THRESHOLDS[kind]
 
 
@@ -34,8 +43,8 @@ def pose_errors(T_est: np.ndarray, T_gt: np.ndarray):
 
 
 def is_success(T_est: np.ndarray, T_gt: np.ndarray, kind: str = "indoor",
-               thresholds: Optional[SuccessThresholds] = None) -> np.ndarray:
-    th = thresholds or thresholds_for(kind)
+               thresholds: Optional[SuccessThresholds] = None, voxel: Optional[float] = None) -> np.ndarray:
+    th = thresholds or thresholds_for(kind, voxel)
     rre, rte = pose_errors(T_est, T_gt)
     return (rre < th.rre_deg) & (rte < th.rte_m)
 
@@ -69,3 +78,39 @@ def false_alarm_rate(confidence: np.ndarray, success: np.ndarray, lam: float) ->
     if not ok.any():
         return float("nan")
     return float(np.mean(conf[ok] < lam))
+
+
+@dataclass(frozen=True)
+class Calibration:
+    """Reliability of a confidence: per equal-width bin its count, mean confidence and success rate."""
+
+    ece: float                 # Σ_b (n_b / n) · |acc_b − conf_b|; NaN without any finite confidence
+    edges: np.ndarray          # (bins + 1,) 0, 1/bins, …, 1
+    count: np.ndarray          # (bins,) int
+    confidence: np.ndarray     # (bins,) mean confidence per bin (NaN where empty)
+    accuracy: np.ndarray       # (bins,) observed success rate per bin (NaN where empty)
+
+
+def expected_calibration_error(confidence: np.ndarray, correct: np.ndarray, bins: int = 10) -> Calibration:
+    """Expected calibration error over ``bins`` equal-width confidence bins on [0, 1].
+
+    Bin b holds confidences in [b/bins, (b+1)/bins) (the last one includes 1); non-finite confidences
+    are left out. ECE = Σ_b (n_b / n) · |acc_b − conf_b| with n the number of confidences kept.
+    """
+    conf = np.asarray(confidence, dtype=np.float64).ravel()
+    ok = np.asarray(correct, dtype=bool).ravel()
+    if conf.shape != ok.shape:
+        raise ValueError(f"confidence and correct differ in length ({conf.size} vs {ok.size})")
+    if bins < 1:
+        raise ValueError("bins must be at least 1")
+    keep = np.isfinite(conf)
+    conf, ok = np.clip(conf[keep], 0.0, 1.0), ok[keep]
+    idx = np.minimum(np.floor(conf * bins).astype(np.int64), bins - 1)
+    count = np.bincount(idx, minlength=bins).astype(np.int64)
+    with np.errstate(invalid="ignore", divide="ignore"):
+        mean_conf = np.bincount(idx, weights=conf, minlength=bins) / count
+        acc = np.bincount(idx, weights=ok.astype(np.float64), minlength=bins) / count
+    n = int(count.sum())
+    ece = float(np.sum(count[count > 0] / n * np.abs(acc - mean_conf)[count > 0])) if n else float("nan")
+    return Calibration(ece=ece, edges=np.linspace(0.0, 1.0, bins + 1), count=count, confidence=mean_conf,
+                       accuracy=acc)

@@ -121,6 +121,8 @@ def select(prep: Prepared, evaluator: Evaluator, config: Optional[Config] = None
     timings["visibility"] = _ms(t0)
     conf = None
     reason = ""
+    raw = float(scores.raw_confidence[pick]) if scores.raw_confidence is not None else None
+    support = int(scores.support[pick]) if scores.support is not None else None
     if scores.confidence is not None:
         conf = float(scores.confidence[pick])
         failed = conf < cfg.lambda_
@@ -136,7 +138,8 @@ def select(prep: Prepared, evaluator: Evaluator, config: Optional[Config] = None
     return Result(transform=T, confidence=conf, failed=failed, evaluator=evaluator.name,
                   candidates=prep.candidates, cc=prep.cc, shortlist=sl, scores=scores.score,
                   confidences=scores.confidence, best=best, num_correspondences=N, timings_ms=timings,
-                  reason=reason, inlier_fraction=inliers / max(N, 1), visibility=violation)
+                  reason=reason, inlier_fraction=inliers / max(N, 1), visibility=violation,
+                  raw_confidence=raw, support=support)
 
 
 def chosen_violation(ctx: PairContext, cfg: Config, T: np.ndarray) -> Optional[float]:
@@ -181,8 +184,8 @@ class Pipeline:
         """Swap parameters for the next pair; rebuild the evaluator only when its identity changes."""
         new.validate()
         old = self._config
-        if (new.evaluator, new.weights, new.device, new.preset) != (old.evaluator, old.weights, old.device,
-                                                                   old.preset):
+        if (new.evaluator, new.weights, new.device, new.preset, new.calibration) != (
+                old.evaluator, old.weights, old.device, old.preset, old.calibration):
             self._evaluator = get_evaluator(new.evaluator, new)
         else:
             self._evaluator.config = new

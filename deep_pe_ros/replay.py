@@ -490,7 +490,7 @@ def replay(bag: PathLike, out: PathLike, source_topic: str, target_topic: Option
         if out.exists() and not out.is_dir():
             raise ValueError(f"out: {out} exists and is not a directory")
         out.mkdir(parents=True, exist_ok=True)
-        th = thresholds_for(cfg.preset)
+        th = thresholds_for(cfg.preset, cfg.voxel_size)
         info = {"bag": str(bag), "out": str(out), "source_topic": source_topic, "target_topic": target_topic,
                 "pairing": pairing, "gt": gt_topic or (str(gt_poses) if gt_poses else None),
                 "gt_frame": world or None, "config": cfg.preset, "evaluator": cfg.evaluator,
@@ -604,7 +604,7 @@ def _register(pipe, cfg: Config, k: int, sref: CloudRef, tref: CloudRef, s, t, P
     if np.isfinite(P_s).all() and np.isfinite(P_t).all():
         T_gt = bags.relative_gt(P_s, P_t)
         rre, rte = (float(v) for v in pose_errors(T, T_gt))
-        th = thresholds_for(cfg.preset)
+        th = thresholds_for(cfg.preset, cfg.voxel_size)
         success = float(rre < th.rre_deg and rte < th.rte_m)
     rec = ((sref.stamp_ns - t0_ns) * 1e-9, conf, failed, rre, rte, success, dict(timings))
 

@@ -100,6 +100,8 @@ class Scores:
     confidence: Optional[np.ndarray] = None
     refined: Optional[np.ndarray] = None          # (S, 4, 4) poses the evaluator already refined (FS-TCD)
     timings_ms: Dict[str, float] = field(default_factory=dict)   # the evaluator's own stages
+    raw_confidence: Optional[np.ndarray] = None   # Deep-PE's network output before the trust head
+    support: Optional[np.ndarray] = None          # candidates within the consensus radius (trust head)
 
 
 @dataclass
@@ -121,6 +123,8 @@ class Result:
     reason: str = ""                      # why failed, when it did
     inlier_fraction: float = 0.0          # share of correspondences within τ under ``transform``
     visibility: Optional[float] = None    # free-space violation share of ``transform`` (with a sensor model)
+    raw_confidence: Optional[float] = None   # Deep-PE's network output for the chosen pose (before calibration)
+    support: Optional[int] = None         # shortlisted candidates that agree with the chosen one
 
     def candidate_score(self, index: int) -> Optional[float]:
         """Score of candidate ``index`` if it was on the shortlist."""

@@ -52,6 +52,8 @@ CKPT_FORMAT = "deep_pe_ros.deep_pe.ckpt"
 BETA_VOXELS = 4.0          # correct pose: d(x) < β = 4·voxel
 TAU_VOXELS = 2.0           # GT correspondence: within τ = 2·voxel of a target keypoint
 SUCCESS = {"indoor": (15.0, 0.30), "outdoor": (5.0, 0.60)}   # RRE deg, RTE m (benchmark success)
+NO_OVERLAP = 0.05          # pairs sharing less than this: hard negatives, no pose of them is "correct"
+WRONG_D_BETAS = 1e3        # d(x) given to every pose of such a pair (far beyond β: label 0)
 
 
 # ---------------------------------------------------------------------------------------------------
@@ -78,6 +80,7 @@ class PairData:
     cand_d: np.ndarray        # (S,)
     shortlist: np.ndarray     # indices of the CC shortlist (what the evaluator scores at inference)
     vis: object = None        # visibility.PairVisibility of the pair's range images (visibility models)
+    negative_only: bool = False   # nothing shared (overlap < NO_OVERLAP): every pose is a wrong answer
 
 
 def pose_rmse(R: np.ndarray, t: np.ndarray, T_gt: np.ndarray, mu: np.ndarray, M2: np.ndarray) -> np.ndarray:
@@ -138,6 +141,7 @@ def prepare_pair(path, extractor, voxel: Optional[float] = None) -> PairData:
     if voxel is None and "voxel" in z.files and np.isfinite(float(z["voxel"])):
         voxel = float(z["voxel"])       # the registration voxel the pair was made for (as the benchmark does)
     cfg = pair_config(kind, voxel)
+    overlap = float(z["overlap"]) if "overlap" in z.files else float("nan")
     ctx, cands, cc = _pipeline_prepare(src, tgt, cfg)
     two_s, two_t = extractor.extract(ctx)
     v = cfg.voxel_size
@@ -155,7 +159,8 @@ def prepare_pair(path, extractor, voxel: Optional[float] = None) -> PairData:
     return PairData(name=Path(path).name, kind=kind if kind in PRESETS else "indoor", voxel=v, t=cfg.t,
                     beta=BETA_VOXELS * v, src=two_s, tgt=two_t, T=T, mu=mu, M2=M2, n_gt=int(len(gt)),
                     cand_R=R.astype(np.float32), cand_t=t.astype(np.float32), cand_cc=cc,
-                    cand_d=pose_rmse(R, t, T, mu, M2).astype(np.float32), shortlist=short.astype(np.int64))
+                    cand_d=pose_rmse(R, t, T, mu, M2).astype(np.float32), shortlist=short.astype(np.int64),
+                    negative_only=bool(overlap < NO_OVERLAP))
 
 
 _TWO = ("coarse_xyz", "coarse_desc", "coarse_normals", "fine_xyz", "fine_desc", "fine_normals")
@@ -167,7 +172,7 @@ def _save_pair(pd: PairData, path: Path) -> None:
     arrays.update({f"tgt_{k}": getattr(pd.tgt, k) for k in _TWO})
     arrays.update({k: getattr(pd, k) for k in _ARR})
     arrays["meta"] = np.array(json.dumps({"name": pd.name, "kind": pd.kind, "voxel": pd.voxel, "t": pd.t,
-                                          "beta": pd.beta, "n_gt": pd.n_gt}))
+                                          "beta": pd.beta, "n_gt": pd.n_gt, "negative_only": pd.negative_only}))
     tmp = path.with_name(path.name + ".tmp.npz")
     np.savez(tmp, **arrays)
     tmp.replace(path)
@@ -181,9 +186,12 @@ def _load_pair(path: Path, beta_voxels: Optional[float] = None) -> PairData:
     meta = json.loads(str(z["meta"]))
     if beta_voxels:
         meta["beta"] = float(beta_voxels) * meta["voxel"]
+    meta.setdefault("negative_only", False)
+    arrays = {k: z[k] for k in _ARR}
+    if meta["negative_only"]:
+        arrays["cand_d"] = np.full_like(arrays["cand_d"], WRONG_D_BETAS * meta["beta"])
     return PairData(src=TwoLevel(**{k: z[f"src_{k}"] for k in _TWO}),
-                    tgt=TwoLevel(**{k: z[f"tgt_{k}"] for k in _TWO}),
-                    **{k: z[k] for k in _ARR}, **meta)
+                    tgt=TwoLevel(**{k: z[f"tgt_{k}"] for k in _TWO}), **arrays, **meta)
 
 
 def _vis_path(cache_path: Path) -> Path:
@@ -307,6 +315,8 @@ def perturb(pd: PairData, rng: np.random.Generator, n: int):
         dR = rotation_about(rng.normal(size=3), np.deg2rad(rng.uniform(lo, hi)))
         R[i] = Rg @ dR
         t[i] = Rg @ (pd.mu - dR @ pd.mu) + tg + rng.normal(0.0, sig * pd.beta, 3)
+    if pd.negative_only:
+        return R, t, np.full(n, WRONG_D_BETAS * pd.beta)
     return R, t, pose_rmse(R, t, pd.T, pd.mu, pd.M2)
 
 
@@ -320,7 +330,7 @@ def sample_poses(pd: PairData, rng: np.random.Generator, n_pos: int = 10, n_neg:
         parts_R.append(pd.cand_R[take].astype(np.float64))
         parts_t.append(pd.cand_t[take].astype(np.float64))
         parts_d.append(pd.cand_d[take].astype(np.float64))
-    need = [n_pos - len(parts_d[0]), n_neg - len(parts_d[1])]
+    need = [0 if pd.negative_only else n_pos - len(parts_d[0]), n_neg - len(parts_d[1])]
     extra = [[], []]
     for _ in range(20):
         if need[0] <= 0 and need[1] <= 0:

@@ -3,7 +3,7 @@
 # Every key must be a parameter the node declares: it refuses to start on unknown keys (typos).
 register_node:
   ros__parameters:
-    config: indoor            # preset: indoor | outdoor
+    config: indoor            # preset: indoor | outdoor | object
     voxel_size: 0.05          # m
     delta: 0.4                # fraction of candidates the evaluator scores, (0, 1]
     k: 16                     # Deep-PE neighbours per point
@@ -12,6 +12,7 @@ register_node:
     max_correspondences: 2500
     evaluator: deep_pe        # cc | mae | mse | fs_tcd | fsv | deep_pe
     weights: ""               # "" = shipped default weights
+    calibration: auto         # trust head: auto (fitted for the weights) | none (raw network) | file.trust.json
     device: auto              # auto | cpu | cuda
     # free-space test (fsv evaluator, visibility models, max_violation); the camera is at the cloud
     # frame origin unless sensor_pose [x, y, z, roll, pitch, yaw] says otherwise. E.g. a 640x480 depth

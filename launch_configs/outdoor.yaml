@@ -4,7 +4,7 @@
 # Every key must be a parameter the node declares: it refuses to start on unknown keys (typos).
 register_node:
   ros__parameters:
-    config: outdoor           # preset: indoor | outdoor
+    config: outdoor           # preset: indoor | outdoor | object
     voxel_size: 0.3           # m
     delta: 0.4                # fraction of candidates the evaluator scores, (0, 1]
     k: 16                     # Deep-PE neighbours per point
@@ -13,6 +13,7 @@ register_node:
     max_correspondences: 2500
     evaluator: deep_pe        # cc | mae | mse | fs_tcd | fsv | deep_pe
     weights: ""               # "" = shipped default weights
+    calibration: auto         # trust head: auto (fitted for the weights) | none (raw network) | file.trust.json
     device: auto              # auto | cpu | cuda
     # free-space test: a 64-beam spinning LiDAR (HDL-64E-like), sensor at the cloud frame origin
     sensor_model: spherical   # none | pinhole | spherical | auto

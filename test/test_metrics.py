@@ -38,3 +38,30 @@ def test_inlier_ratio_and_fsrr():
     assert metrics.fsrr(conf, fail_scene, 0.5) == pytest.approx(0.5)
     assert metrics.false_alarm_rate(conf, ~fail_scene, 0.5) == pytest.approx(0.5)
     assert np.isnan(metrics.fsrr(conf, np.zeros(4, bool), 0.5))
+
+
+def test_object_success_scales_with_the_voxel():
+    gt = np.eye(4)
+    off = lambda d: make_T(np.eye(3), np.array([d, 0, 0]))      # noqa: E731
+    assert metrics.thresholds_for("object", 0.002).rte_m == pytest.approx(0.012)
+    assert metrics.is_success(off(0.010), gt, "object", voxel=0.002)
+    assert not metrics.is_success(off(0.015), gt, "object", voxel=0.002)
+    assert metrics.is_success(off(0.015), gt, "object", voxel=0.003)             # 1.8 cm
+    assert not metrics.is_success(make_T(rotation_about([0, 0, 1], np.deg2rad(15.1)), np.zeros(3)), gt, "object",
+                                  voxel=0.002)
+
+
+def test_expected_calibration_error_hand_computed():
+    conf = np.array([0.05, 0.15, 0.18, 0.95, 1.0, np.nan])
+    correct = np.array([False, True, False, True, True, True])
+    cal = metrics.expected_calibration_error(conf, correct, bins=10)
+    # bin 0: {0.05} acc 0; bin 1: {0.15, 0.18} mean 0.165, acc 0.5; bin 9: {0.95, 1.0} mean 0.975, acc 1
+    # ECE = 1/5 · 0.05 + 2/5 · 0.335 + 2/5 · 0.025 = 0.154 (the NaN confidence is left out)
+    assert cal.ece == pytest.approx(0.154)
+    np.testing.assert_array_equal(cal.count, [1, 1 + 1, 0, 0, 0, 0, 0, 0, 0, 2])
+    np.testing.assert_allclose(cal.confidence[[0, 1, 9]], [0.05, 0.165, 0.975])
+    np.testing.assert_allclose(cal.accuracy[[0, 1, 9]], [0.0, 0.5, 1.0])
+    assert np.isnan(cal.accuracy[2]) and len(cal.edges) == 11
+    assert metrics.expected_calibration_error([0.3, 0.7], [True, True], bins=10).count[[3, 7]].tolist() == [1, 1]
+    assert metrics.expected_calibration_error([0.8, 0.8], [True, False]).ece == pytest.approx(0.3)
+    assert np.isnan(metrics.expected_calibration_error([], []).ece)

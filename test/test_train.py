@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import argparse
+import json
 import math
 
 import numpy as np
@@ -210,8 +211,20 @@ def test_visibility_training_caches_range_images_and_fine_tunes(pair_dirs, senso
     assert net.arch.visibility and np.isfinite(vis["history"][0]["loss"])
     sidecars = sorted(cache.glob("*.vis.npz"))
     assert len(sidecars) == 4                                  # 3 training + 1 validation pair
-    pv = tr.load_range_images(sidecars[0].with_name(sidecars[0].name.replace(".vis.npz", ".npz")), 2)
-    assert pv is not None and pv.target_image.coverage > 0.05
+    # Every sidecar holds exactly the range images of its own pair file (cache names are hashes of
+    # paths and mtimes, so no sidecar may be singled out by its sort order).
+    from deep_pe_ros import visibility
+
+    ext = Arch(**{**SMALL, "visibility": True}).extractor()
+    for split in ("train", "val"):
+        for f in sorted((root / split).glob("*.npz")):
+            c = cache / tr._cache_name(f, ext, None)
+            pv = tr.load_range_images(c, 2)
+            z = np.load(f, allow_pickle=False)
+            model = visibility.sensor_from_dict(json.loads(str(z["sensor"])))
+            want = visibility.RangeImage.build(z["tgt"], model, window=2)
+            assert pv is not None and pv.target_image.coverage > 0.0
+            assert np.array_equal(pv.target_image.raw.numpy(), want.raw.numpy())
     # Fine-tuning a plain model into a visibility one (pairs without a sensor simply get no images).
     plain = _run(pair_dirs, tmp_path / "plain.pt", epochs=1)
     ft = tr.train(root / "train", root / "val", tmp_path / "ft.pt", init=plain["out"], arch={"visibility": True},

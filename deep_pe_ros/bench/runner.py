@@ -8,6 +8,7 @@ skips the pairs already there, so an interrupted benchmark resumes where it stop
 
 from __future__ import annotations
 
+import fnmatch
 import hashlib
 import json
 import time
@@ -40,6 +41,7 @@ class BenchOptions:
     lambdas: List[float] = field(default_factory=lambda: list(DEFAULT_LAMBDAS))
     deltas: List[float] = field(default_factory=lambda: list(DEFAULT_DELTAS))
     limit: Optional[int] = None
+    pairs: Optional[str] = None      # fnmatch pattern on the pair file's stem (e.g. 'dragon_*')
     extra_weights: Dict[str, str] = field(default_factory=dict)   # row name → Deep-PE weights file
     max_correspondences: Optional[int] = None
     use_sensor: bool = True          # False: ignore the pair files' sensors (no free-space reasoning)
@@ -47,7 +49,7 @@ class BenchOptions:
 
     def signature(self) -> str:
         d = asdict(self)
-        for k in ("out", "limit", "progress", "data"):
+        for k in ("out", "limit", "pairs", "progress", "data"):
             d.pop(k)
         if d["use_sensor"]:          # the default; left out so records of earlier runs still resume
             d.pop("use_sensor")
@@ -83,7 +85,13 @@ def _pair_record(pair: dict, set_name: str, opts: BenchOptions, evs: _Evaluators
     if opts.max_correspondences:
         overrides["max_correspondences"] = opts.max_correspondences
     cfg = preset(kind, **overrides)
+    voxel = float(pair.get("voxel", np.nan))
+
+    def success(T):                            # object pairs: 15° and 6 voxels of this pair's voxel
+        return is_success(T, T_gt, kind, voxel=voxel)
+
     rec = {"set": set_name, "pair": pair["name"], "kind": kind, "overlap": float(pair.get("overlap", np.nan)),
+           "voxel": voxel if np.isfinite(voxel) else None, "lambda": float(cfg.lambda_),
            "methods": {}, "unavailable": {}}
     sensor = (pair.get("sensor") or None) if opts.use_sensor else None
     prep = prepare(Cloud(pair["src"], sensor=sensor), Cloud(pair["tgt"], sensor=sensor), cfg,
@@ -96,7 +104,7 @@ def _pair_record(pair: dict, set_name: str, opts: BenchOptions, evs: _Evaluators
     rec["num_correspondences"] = len(corr)
     rec["num_candidates"] = len(cands)
     rec["inlier_ratio"] = inlier_ratio(corr.P, corr.Q, T_gt, cfg.inlier_threshold)
-    ok_cands = is_success(cands.T, T_gt, kind) if len(cands) else np.zeros(0, bool)
+    ok_cands = success(cands.T) if len(cands) else np.zeros(0, bool)
     rec["oracle"] = bool(ok_cands.any())
     rec["oracle_in_shortlist"] = bool(ok_cands[shortlist(prep.cc, cfg)].any()) if len(cands) else False
     rec["timings_ms"] = dict(prep.timings_ms)
@@ -111,8 +119,14 @@ def _pair_record(pair: dict, set_name: str, opts: BenchOptions, evs: _Evaluators
             rec["unavailable"][row] = f"unavailable ({exc})"
             continue
         rre, rte = pose_errors(res.transform, T_gt)
-        m = {"success": bool(is_success(res.transform, T_gt, kind)), "rre_deg": float(rre), "rte_m": float(rte),
-             "confidence": res.confidence, "failed": bool(res.failed),
+        reason = str(res.reason or "")
+        # A gate: failed for another reason than the confidence (free-space violation, too few inliers or
+        # correspondences). The pipeline skips the violation check once the confidence failed at its λ,
+        # so it is judged here too: at a smaller λ that pose would still be flagged by the gate.
+        gate = bool(res.failed and not reason.startswith("confidence")) or bool(
+            res.visibility is not None and cfg.max_violation > 0 and res.visibility > cfg.max_violation)
+        m = {"success": bool(success(res.transform)), "rre_deg": float(rre), "rte_m": float(rte),
+             "confidence": res.confidence, "failed": bool(res.failed), "reason": reason, "gate": gate,
              "evaluation_ms": res.timings_ms.get("evaluation", 0.0), "refine_ms": res.timings_ms.get("refine", 0.0),
              "violation": res.visibility}
         m["total_ms"] = sum(prep.timings_ms.values()) + m["evaluation_ms"] + m["refine_ms"]
@@ -127,7 +141,7 @@ def _pair_record(pair: dict, set_name: str, opts: BenchOptions, evs: _Evaluators
                 sl = shortlist(prep.cc, cfg.replace(delta=d))
                 pick = sl[np.lexsort((np.arange(len(sl)), -all_scores[sl]))[0]]
                 T = refine(cands.T[pick], corr.P, corr.Q, cfg.refine_threshold, cfg.refine_iters)
-                by_delta[str(d)] = bool(is_success(T, T_gt, kind))
+                by_delta[str(d)] = bool(success(T))
             m["success_by_delta"] = by_delta
         rec["methods"][row] = m
     for name, peer in peers.items():
@@ -137,7 +151,7 @@ def _pair_record(pair: dict, set_name: str, opts: BenchOptions, evs: _Evaluators
         T, ms, err = timed_run(peer, pair["src"], pair["tgt"], prep.ctx.source, prep.ctx.target, cfg.voxel_size,
                                cfg.inlier_threshold)
         rre, rte = pose_errors(T, T_gt)
-        rec["methods"][name] = {"success": bool(is_success(T, T_gt, kind)) and err is None, "rre_deg": float(rre),
+        rec["methods"][name] = {"success": bool(success(T)) and err is None, "rre_deg": float(rre),
                                 "rte_m": float(rte), "confidence": None, "failed": err is not None,
                                 "total_ms": ms + prep.timings_ms["features"] if name != "kiss_matcher" else ms,
                                 "peer_ms": ms, "error": err}
@@ -197,7 +211,11 @@ def run_bench(opts: BenchOptions) -> str:
                  else sorted(p.name for p in d.glob("*.npz")))
         if not names:
             raise ValueError(f"--data: no pair files in {d}")
+        if opts.pairs:                         # a set without a match is left out
+            names = [n for n in names if fnmatch.fnmatchcase(Path(n).stem, opts.pairs)]
         jobs += [(d.name, d / n) for n in names[:opts.limit]]
+    if not jobs:
+        raise ValueError(f"--pairs: no pair file matches {opts.pairs!r}")
     records = []
     t_start = time.perf_counter()
     with rec_path.open("a") as log:
@@ -223,7 +241,7 @@ def _floats(text: str) -> List[float]:
 
 
 def add_cli(subparsers) -> None:
-    p = subparsers.add_parser("bench", help="benchmark evaluators and peers on generated pair sets",
+    p = subparsers.add_parser("bench", help="benchmark evaluators and peers on pair sets",
                               description="Benchmark every evaluator and peer on the same pairs; writes "
                                           "OUT/report.md, CSVs and plots, and prints the Markdown.")
     p.add_argument("--data", nargs="+", required=True, help="pair directories (one test set each)")
@@ -232,7 +250,8 @@ def add_cli(subparsers) -> None:
     p.add_argument("--delta", type=float, default=0.4, help="CC pre-selection share δ (default 0.4)")
     p.add_argument("--lambdas", default=",".join(map(str, DEFAULT_LAMBDAS)), help="λ values for FSRR")
     p.add_argument("--deltas", default=",".join(map(str, DEFAULT_DELTAS)), help="δ values for RR vs δ")
-    p.add_argument("--limit", type=int, help="at most N pairs per set (quick runs)")
+    p.add_argument("--limit", type=int, help="at most the first N pairs per set, in manifest order (quick runs)")
+    p.add_argument("--pairs", metavar="GLOB", help="only pairs whose file stem matches GLOB (e.g. 'dragon_*')")
     p.add_argument("--extra-weights", action="append", default=[], metavar="NAME=FILE",
                    help="an extra Deep-PE row with other weights (ablations); repeatable")
     p.add_argument("--max-correspondences", type=int, help="override the presets' correspondence cap")
@@ -253,7 +272,7 @@ def run_cli(args) -> int:
     opts = BenchOptions(data=args.data, out=args.out,
                         evaluators=[e for e in args.evaluators.split(",") if e],
                         peers=[p for p in args.peers.split(",") if p], delta=args.delta,
-                        lambdas=_floats(args.lambdas), deltas=_floats(args.deltas), limit=args.limit,
+                        lambdas=_floats(args.lambdas), deltas=_floats(args.deltas), limit=args.limit, pairs=args.pairs,
                         extra_weights=extra, max_correspondences=args.max_correspondences,
                         use_sensor=not args.no_sensor, progress=not args.quiet)
     print(run_bench(opts))

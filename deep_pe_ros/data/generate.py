@@ -15,13 +15,24 @@ from typing import Optional, Union
 import numpy as np
 from tqdm import tqdm
 
-from .pairs import BINS, VOXEL, IndoorParams, OutdoorParams, indoor_scene_pairs, outdoor_scene_pairs
+from .pairs import (
+    BINS,
+    OUTDOOR_NONE_DISTANCE,
+    VOXEL,
+    IndoorParams,
+    ObjectParams,
+    OutdoorParams,
+    indoor_scene_pairs,
+    object_scene_pairs,
+    outdoor_scene_pairs,
+)
 from .store import save_pair
 
-KINDS = ("indoor", "outdoor")
+KINDS = ("indoor", "outdoor", "object")
+PARAMS = {"indoor": IndoorParams, "outdoor": OutdoorParams, "object": ObjectParams}
 SPLITS = {"train": 0, "val": 1_000_000, "test": 2_000_000}
 SPLIT_SIZE = 1_000_000
-_KIND_ID = {"indoor": 1, "outdoor": 2}
+_KIND_ID = {"indoor": 1, "outdoor": 2, "object": 3}
 FORMAT = "deep_pe_ros.data/1"
 OVERLAP_DEFINITION = ("max over both directions of the fraction of one cloud's points (voxel-downsampled at "
                       "`voxel`) within 1.5*voxel of a voxel-downsampled point of the other, under T; the "
@@ -64,7 +75,7 @@ def _overlap_range(bin: str, overlap_min: Optional[float], overlap_max: Optional
 def generate(kind: str, split: str, pairs: int, seed: int, out: Union[str, Path], bin: str = "any",
              progress: bool = True, overlap_min: Optional[float] = None, overlap_max: Optional[float] = None,
              pairs_per_scene: Optional[int] = None,
-             params: Optional[Union[IndoorParams, OutdoorParams]] = None) -> Path:
+             params: Optional[Union[IndoorParams, OutdoorParams, ObjectParams]] = None) -> Path:
     """Write ``out/pair_00000.npz …`` and ``out/manifest.json``; returns ``out``.
 
     Scenes are generated one after another (scene seeds split base + seed, + 1, …) and each contributes up to
@@ -81,9 +92,11 @@ def generate(kind: str, split: str, pairs: int, seed: int, out: Union[str, Path]
     scene_seed(split, seed, 0)
     lo, hi = _overlap_range(bin, overlap_min, overlap_max)
     if params is None:
-        params = IndoorParams() if kind == "indoor" else OutdoorParams()
-    if not isinstance(params, IndoorParams if kind == "indoor" else OutdoorParams):
+        params = PARAMS[kind]()
+    if not isinstance(params, PARAMS[kind]):
         raise ValueError(f"params: wrong parameter type {type(params).__name__} for kind {kind}")
+    if kind == "outdoor" and bin == "none" and "none" not in params.distance:
+        params = replace(params, distance={**params.distance, "none": OUTDOOR_NONE_DISTANCE})
     if pairs_per_scene is not None:
         if pairs_per_scene < 1:
             raise ValueError(f"pairs-per-scene: must be >= 1, got {pairs_per_scene}")
@@ -112,6 +125,8 @@ def generate(kind: str, split: str, pairs: int, seed: int, out: Union[str, Path]
             n_max = min(params.pairs_per_scene, pairs - len(entries))
             if kind == "indoor":
                 got = indoor_scene_pairs(s, rng, lo, hi, params, n_max)
+            elif kind == "object":
+                got = object_scene_pairs(s, rng, lo, hi, bin, params, n_max)
             else:
                 got = outdoor_scene_pairs(s, rng, lo, hi, bin, params, n_max)
             seeds_used.append(s)
@@ -138,20 +153,23 @@ def generate(kind: str, split: str, pairs: int, seed: int, out: Union[str, Path]
 # --- CLI ------------------------------------------------------------------------------------------
 def add_cli(subparsers) -> None:
     """Mount ``data generate`` on a ``deep-pe`` argparse sub-parser collection."""
-    p = subparsers.add_parser("data", help="synthetic indoor / outdoor registration data sets")
+    p = subparsers.add_parser("data", help="synthetic indoor / outdoor / object registration data sets")
     sub = p.add_subparsers(dest="data_command", metavar="{generate}")
     sub.required = True
     g = sub.add_parser("generate", help="write pair_*.npz + manifest.json for one split and overlap bin")
-    g.add_argument("--kind", required=True, choices=KINDS, help="indoor (3DMatch-like) or outdoor (KITTI-like)")
+    g.add_argument("--kind", required=True, choices=KINDS,
+                   help="indoor (3DMatch-like), outdoor (KITTI-like) or object (laser-triangulation scans "
+                   "around a statuette)")
     g.add_argument("--split", required=True, choices=tuple(SPLITS), help="train, val or test (disjoint seeds)")
     g.add_argument("--pairs", required=True, type=int, help="number of pairs to write")
     g.add_argument("--seed", type=int, default=0, help="offset into the split's seed range (default 0)")
     g.add_argument("--out", required=True, help="output directory")
     g.add_argument("--bin", default="any", choices=tuple(BINS),
-                   help="overlap bin: hi (>30%%, 3DMatch), lo (10-30%%, 3DLoMatch), any (>=10%%)")
+                   help="overlap bin: hi (>30%%, 3DMatch), lo (10-30%%, 3DLoMatch), any (>=10%%), "
+                   "none (<2%%: hard negatives)")
     g.add_argument("--overlap-min", type=float, default=None, help="override the bin's lower overlap bound")
     g.add_argument("--overlap-max", type=float, default=None, help="override the bin's upper overlap bound")
-    g.add_argument("--pairs-per-scene", type=int, default=None, help="pairs drawn from one room / drive (6)")
+    g.add_argument("--pairs-per-scene", type=int, default=None, help="pairs drawn from one room / drive / object (4)")
     g.add_argument("--quiet", action="store_true", help="no progress bar")
     p.set_defaults(func=run_cli)
 

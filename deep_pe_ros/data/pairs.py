@@ -15,12 +15,17 @@ import numpy as np
 from scipy.spatial import cKDTree
 
 from ..geometry import rotation_about
+from .objects import TriangulationScanner, make_object, turntable_poses
 from .scenes import make_room, make_street
 from .sensors import PinholeCamera, SpinningLidar, raycasting_scene
 from .trajectory import RoomTrajectory, drive_poses
 
-BINS = {"hi": (0.30, 1.0), "lo": (0.10, 0.30), "any": (0.10, 1.0)}
-VOXEL = {"indoor": 0.05, "outdoor": 0.30}
+# "none": hard negatives, two views that share (almost) nothing
+BINS = {"hi": (0.30, 1.0), "lo": (0.10, 0.30), "any": (0.10, 1.0), "none": (0.0, 0.02)}
+VOXEL = {"indoor": 0.05, "outdoor": 0.30, "object": 0.002}
+# scan distance for outdoor "none" pairs; added to OutdoorParams.distance only when that bin is asked for,
+# so the manifests of the other bins keep their bytes
+OUTDOOR_NONE_DISTANCE = (60.0, 150.0)
 
 
 def voxel_down(points: np.ndarray, voxel: float) -> np.ndarray:
@@ -255,4 +260,128 @@ def outdoor_scene_pairs(scene_seed: int, rng: np.random.Generator, lo: float, hi
                     "meta": {"scene_seed": int(scene_seed), "src_station": float(stations[a]),
                              "tgt_station": float(stations[b]), "distance": float(np.linalg.norm(T[:3, 3])),
                              "overlap_src_tgt": round(ov_ab, 6), "overlap_tgt_src": round(ov_ba, 6)}})
+    return out
+
+
+@dataclass
+class ObjectParams:
+    """Knobs of the object generator (recorded in the manifest)."""
+
+    scanner: TriangulationScanner = field(default_factory=TriangulationScanner)
+    size: tuple = (0.08, 0.30)           # largest extent of the object (m)
+    plate: float = 0.3                   # probability of a flat base plate (turntable stand)
+    az_step_deg: tuple = (15.0, 40.0)    # turntable step, drawn per object
+    elevation_deg: tuple = (-20.0, 50.0)
+    rings: tuple = (1, 2)                # elevation rings per object (inclusive range)
+    max_scans: int = 16
+    max_points: int = 40000
+    min_points: int = 500
+    pairs_per_scene: int = 4
+    none_other_object: float = 0.5       # share of "none" pairs drawn between two different objects
+
+    def to_dict(self) -> dict:
+        d = {k: getattr(self, k) for k in self.__dataclass_fields__ if k != "scanner"}
+        d = {k: list(v) if isinstance(v, tuple) else v for k, v in d.items()}
+        d["scanner"] = self.scanner.params()
+        return d
+
+
+def _object_scans(scene_seed: int, rng: np.random.Generator, params: ObjectParams, index: int):
+    """One object and its turntable scans: (object, baseline, list of scan dicts)."""
+    obj = make_object(rng, params.size, params.plate)
+    scene = raycasting_scene(obj.vertices, obj.triangles)
+    scanner = params.scanner
+    baseline = float(rng.uniform(*scanner.baseline))  # one device per object
+    poses = turntable_poses(obj, rng, scanner, params.az_step_deg, params.elevation_deg, params.rings,
+                            params.max_scans)
+    voxel = VOXEL["object"]
+    scans = []
+    for k, (P, dist, az, el) in enumerate(poses):
+        srng = np.random.default_rng([scene_seed, 3, index, k])  # per-scan stream
+        st = scanner.draw(srng)
+        half_tan = scanner.fov_margin * obj.radius / np.sqrt(dist * dist - obj.radius ** 2)
+        pts = scanner.render(scene, P, srng, baseline, half_tan, distance=dist, **st)
+        pts = _cap(pts, params.max_points, srng).astype(np.float32)
+        w = transform(P, voxel_down(pts.astype(np.float64), voxel))  # voxelised in its own frame
+        meta = {"azimuth_deg": round(az, 3), "elevation_deg": round(el, 3), "standoff": round(dist, 5),
+                **{k2: (round(v, 6) if isinstance(v, float) else v) for k2, v in st.items()}}
+        scans.append({"pts": pts, "pose": P, "world": w, "tree": cKDTree(w) if len(w) else None, "meta": meta})
+    return obj, baseline, scans
+
+
+def _scan_overlap(a: dict, b: dict, voxel: float) -> tuple:
+    if a["tree"] is None or b["tree"] is None:
+        return 0.0, 0.0
+    return _overlap_world(a["world"], b["tree"], voxel), _overlap_world(b["world"], a["tree"], voxel)
+
+
+def _object_meta(obj, baseline: float) -> dict:
+    return {"shape": obj.shape, "size": round(obj.size, 6), "parts": int(obj.parts), "plate": obj.plate,
+            "baseline": round(baseline, 6)}
+
+
+def object_scene_pairs(scene_seed: int, rng: np.random.Generator, lo: float, hi: float, bin_name: str,
+                       params: ObjectParams, n_max: int) -> list:
+    """Up to ``n_max`` scan pairs around one object with overlap in [lo, hi] (src → tgt).
+
+    For the ``none`` bin a share ``none_other_object`` of the pairs pairs a scan of this object with one of
+    a second, different object; their T composes both scanner poses in a shared object frame (both objects
+    stand centred on z = 0), which is as wrong a registration as any.
+    """
+    voxel = VOXEL["object"]
+    obj, baseline, scans = _object_scans(scene_seed, rng, params, 0)
+    ok = [len(s["pts"]) >= params.min_points for s in scans]
+    K = len(scans)
+    ov = np.zeros((K, K))
+    for i in range(K):
+        for j in range(i + 1, K):
+            if ok[i] and ok[j]:
+                ov[i, j], ov[j, i] = _scan_overlap(scans[i], scans[j], voxel)
+    pair_ov = np.maximum(ov, ov.T)
+    cand = [(i, j) for i in range(K) for j in range(K) if i != j and ok[i] and ok[j] and lo <= pair_ov[i, j] <= hi]
+    order = _spread_order(np.array([pair_ov[c] for c in cand]), lo, hi, rng)
+    n_same = n_max
+    cross: list = []
+    if bin_name == "none" and params.none_other_object > 0:
+        orng = np.random.default_rng(np.random.SeedSequence([int(scene_seed), 3, 1]))
+        n_cross = int(np.sum(orng.random(n_max) < params.none_other_object))
+        if n_cross:
+            obj_b, baseline_b, scans_b = _object_scans(scene_seed, orng, params, 1)
+            for i in range(K):
+                for j in range(len(scans_b)):
+                    if not ok[i] or len(scans_b[j]["pts"]) < params.min_points:
+                        continue
+                    o_ab, o_ba = _scan_overlap(scans[i], scans_b[j], voxel)
+                    if lo <= max(o_ab, o_ba) <= hi:
+                        cross.append((i, j, o_ab, o_ba))
+            cross = [cross[k] for k in orng.permutation(len(cross))]
+            n_same = n_max - min(n_cross, len(cross))
+    chosen, used = [], {}
+    for k in order:  # each scan in at most two chosen pairs
+        i, j = cand[k]
+        if len(chosen) >= n_same:
+            break
+        if used.get(i, 0) >= 2 or used.get(j, 0) >= 2 or (j, i) in chosen:
+            continue
+        chosen.append((i, j))
+        used[i] = used.get(i, 0) + 1
+        used[j] = used.get(j, 0) + 1
+    cross = cross[:n_max - len(chosen)]  # other-object pairs also fill in for missing same-object ones
+    base = {"scene_seed": int(scene_seed), **_object_meta(obj, baseline)}
+    out = []
+    for i, j in chosen:
+        out.append({"src": scans[i]["pts"], "tgt": scans[j]["pts"], "T": relative(scans[i]["pose"], scans[j]["pose"]),
+                    "overlap": float(pair_ov[i, j]), "kind": "object", "voxel": voxel, "sensor": {},
+                    "meta": {**base, "src_object": 0, "tgt_object": 0, "src_scan": int(i), "tgt_scan": int(j),
+                             "src_settings": scans[i]["meta"], "tgt_settings": scans[j]["meta"],
+                             "overlap_src_tgt": round(float(ov[i, j]), 6),
+                             "overlap_tgt_src": round(float(ov[j, i]), 6)}})
+    for i, j, o_ab, o_ba in cross:
+        a, b = scans[i], scans_b[j]
+        out.append({"src": a["pts"], "tgt": b["pts"], "T": relative(a["pose"], b["pose"]),
+                    "overlap": float(max(o_ab, o_ba)), "kind": "object", "voxel": voxel, "sensor": {},
+                    "meta": {**base, "src_object": 0, "tgt_object": 1, "src_scan": int(i), "tgt_scan": int(j),
+                             "tgt_object_meta": _object_meta(obj_b, baseline_b),
+                             "src_settings": a["meta"], "tgt_settings": b["meta"],
+                             "overlap_src_tgt": round(float(o_ab), 6), "overlap_tgt_src": round(float(o_ba), 6)}})
     return out

@@ -15,7 +15,8 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from ..evaluators import Evaluator
+from ..confidence import resolve_head
+from ..evaluators import Evaluator, correspondence_count
 from ..structures import Candidates, Scores
 from .weights import WeightsError, default_weights_path, load_weights, resolve_device
 
@@ -42,7 +43,10 @@ def _threads(n: int, device: torch.device):
 
 
 class DeepPEEvaluator(Evaluator):
-    """``score`` returns sigmoid confidences (higher is better) as both score and confidence."""
+    """Network confidences of the candidates, turned by the trust head (when one is fitted for these
+    weights, ``calibration: auto``) into a selection score and a calibrated confidence; with
+    ``calibration: none`` the raw sigmoid is both score and confidence.
+    """
 
     name = "deep_pe"
     has_confidence = True
@@ -57,6 +61,7 @@ class DeepPEEvaluator(Evaluator):
         self.model, self.meta = load_weights(self.path, self.device)
         self.arch = self.model.arch
         self.extractor = self.arch.extractor()
+        self.head = resolve_head(getattr(config, "calibration", "auto"), self.path)
         self.chunk = int(chunk)
         self._token = next(_TOKENS)     # cache key of this model's per-pair encodings
 
@@ -100,7 +105,16 @@ class DeepPEEvaluator(Evaluator):
         timings["score"] = (time.perf_counter() - t0) * 1e3
         if not np.isfinite(conf).all():     # never hand NaN to the selector
             conf = np.nan_to_num(conf, nan=0.0)
-        return Scores(score=conf, confidence=conf.copy(), timings_ms=timings)
+        if self.head is None:
+            return Scores(score=conf, confidence=conf.copy(), timings_ms=timings, raw_confidence=conf.copy())
+        t0 = time.perf_counter()
+        cfg = ctx.config
+        cc = correspondence_count(ctx.residuals(candidates), cfg.inlier_threshold)
+        cues = self.head.cues(candidates.R, candidates.t, cc, conf, len(ctx.corr), cfg.voxel_size)
+        score, calibrated = self.head.apply(cues)
+        timings["trust"] = (time.perf_counter() - t0) * 1e3
+        return Scores(score=score, confidence=calibrated, timings_ms=timings, raw_confidence=conf,
+                      support=cues.support)
 
 
 __all__ = ["DeepPEEvaluator", "WeightsError"]

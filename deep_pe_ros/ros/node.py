@@ -639,7 +639,9 @@ class RegisterNode(Node):
             self._stats["pairs_failed"] += failed
             self._last = dict(latency_ms=(time.monotonic() - pair.formed) * 1e3, confidence=conf,
                               failed=failed, reason=reason, timings=dict(res.timings_ms or {}),
-                              correspondences=int(res.num_correspondences or 0), violation=res.visibility)
+                              correspondences=int(res.num_correspondences or 0), violation=res.visibility,
+                              network_confidence=getattr(res, "raw_confidence", None),
+                              support=getattr(res, "support", None))
         if failed:
             self._warn("failed", f"pair at stamp {src.stamp_ns * 1e-9:.3f} failed: {reason}")
 
@@ -725,6 +727,10 @@ class RegisterNode(Node):
                    KeyValue(key="last_correspondences", value=str(last["correspondences"]))]
             if last.get("violation") is not None:
                 kv.append(KeyValue(key="last_free_space_violation", value=f"{last['violation']:.4f}"))
+            if last.get("network_confidence") is not None:      # Deep-PE before the trust head
+                kv.append(KeyValue(key="last_network_confidence", value=f"{last['network_confidence']:.4f}"))
+            if last.get("support") is not None:
+                kv.append(KeyValue(key="last_support", value=str(last["support"])))
             kv += [KeyValue(key=f"time_{k}_ms", value=f"{v:.1f}") for k, v in last["timings"].items()]
         st.values = kv
         arr = DiagnosticArray(status=[st])

@@ -55,6 +55,9 @@ PARAMS: Tuple[Param, ...] = (
     Param("evaluator", str, "Pose evaluator that picks the winning candidate.", field="evaluator",
           choices=EVALUATORS),
     Param("weights", str, "Deep-PE weights file; empty = the shipped default.", field="weights"),
+    Param("calibration", str, "Deep-PE trust head: auto = the one fitted for the weights (consensus-aware "
+          "choice, calibrated confidence), none = the raw network output, or a .trust.json file.",
+          field="calibration"),
     Param("device", str, "Torch device for learned evaluators.", field="device", choices=DEVICES),
     # Free-space (visibility) reasoning: the sensor sits at the cloud frame's origin (REP 103/105
     # sensor frames) unless sensor_pose says where it is mounted in that frame.

@@ -1,0 +1,123 @@
+"""Fit the trust head of one Deep-PE weights file on generated cue sets (from collect.py).
+
+    .venv/bin/python benchmarks/trust/fit.py --weights deep_pe_ros/weights/deep_pe_indoor.pt \
+        --select runs/cues/indoor_lo_train ... --calibrate runs/cues/indoor_lo ... [--out HEAD.json]
+
+Selection weights: listwise on the ``--select`` sets (each pair's δ shortlist, correct candidates as
+targets). Calibration: logistic on the chosen candidate of every ``--calibrate`` pair (label: the chosen
+candidate is correct). Pairs with overlap < 5 % (the ``none`` bin) count every candidate as wrong: with
+nothing shared no pose can be verified. Only generated data may be passed here (the real dev set is for
+checking, never for fitting); the sets used are written into the head's ``meta``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import glob
+import json
+from pathlib import Path
+
+import numpy as np
+
+from deep_pe_ros.confidence import (
+    CALIBRATION_FEATURES,
+    SELECT_FEATURES,
+    TrustHead,
+    calibration_matrix,
+    file_sha256,
+    fit_listwise,
+    fit_logistic,
+    head_path_for,
+)
+from deep_pe_ros.metrics import expected_calibration_error
+
+NO_OVERLAP = 0.05
+
+
+def load_cues(dirs):
+    out = []
+    for d in dirs:
+        for f in sorted(glob.glob(str(Path(d) / "*.npz"))):
+            z = np.load(f)
+            p = {k: z[k] for k in z.files}
+            p["set"] = Path(d).name
+            sl = p["shortlist"]
+            ok = p["ok"].astype(bool) & (float(p["overlap"]) >= NO_OVERLAP)
+            p["ok_sl"] = ok[sl]
+            p["any_ok"] = bool(ok.any())
+            out.append(p)
+    return out
+
+
+def shortlist_cues(head: TrustHead, p):
+    sl = p["shortlist"]
+    return head.cues(p["R"][sl], p["t"][sl], p["cc"][sl], p["conf"][sl], int(p["N"]), float(p["voxel"]))
+
+
+def chosen(head: TrustHead, pairs):
+    """Per pair with candidates: (calibration row of the chosen candidate, its label, raw conf, set)."""
+    X, y, raw, sets = [], [], [], []
+    for p in pairs:
+        if len(p["shortlist"]) == 0:
+            continue
+        cues = shortlist_cues(head, p)
+        s = head.score(cues)
+        i = int(np.argmax(s))
+        X.append(calibration_matrix(cues, s)[i])
+        y.append(bool(p["ok_sl"][i]))
+        raw.append(float(cues.conf[i]))
+        sets.append(p["set"])
+    return np.array(X), np.array(y), np.array(raw), np.array(sets)
+
+
+def main(argv=None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--weights", required=True)
+    ap.add_argument("--select", nargs="+", required=True)
+    ap.add_argument("--calibrate", nargs="+", required=True)
+    ap.add_argument("--out")
+    ap.add_argument("--l2", type=float, default=1e-2)
+    ap.add_argument("--support-deg", type=float, default=10.0)
+    ap.add_argument("--support-voxels", type=float, default=6.0)
+    args = ap.parse_args(argv)
+    for d in args.select + args.calibrate:
+        if "real" in Path(d).resolve().as_posix().split("/"):
+            raise SystemExit(f"fit: {d} looks like real data; fit on generated sets only")
+    sel_pairs = load_cues(args.select)
+    cal_pairs = load_cues(args.calibrate)
+    head = TrustHead(select_w=np.zeros(len(SELECT_FEATURES)), cal_w=np.zeros(len(CALIBRATION_FEATURES)),
+                     cal_b=0.0, support_deg=args.support_deg, support_voxels=args.support_voxels)
+    groups = [(shortlist_cues(head, p).select_matrix(), p["ok_sl"]) for p in sel_pairs if len(p["shortlist"])]
+    init = np.zeros(len(SELECT_FEATURES))
+    init[0] = 1.0                                     # start from "the network's ranking"
+    head.select_w = fit_listwise(groups, init=init)
+
+    def top1(w):
+        return float(np.mean([ok[int(np.argmax(X @ w))] for X, ok in groups if ok.any()]))
+
+    X, y, raw, sets = chosen(head, cal_pairs)
+    w, b = fit_logistic(X, y, l2=args.l2)
+    head.cal_w, head.cal_b = w, b
+    conf = 1.0 / (1.0 + np.exp(-(X @ w + b)))
+    ece_raw = expected_calibration_error(raw, y)[0]
+    ece_cal = expected_calibration_error(conf, y)[0]
+    report = {
+        "select_pairs": len(groups), "select_top1_network": top1(init), "select_top1_head": top1(head.select_w),
+        "calibrate_pairs": int(len(y)), "calibrate_correct": int(y.sum()),
+        "ece_network": float(ece_raw), "ece_head": float(ece_cal),
+        "flag@0.5_wrong_head": float(np.mean(conf[~y] < 0.5)) if (~y).any() else None,
+        "flag@0.5_correct_head": float(np.mean(conf[y] < 0.5)) if y.any() else None,
+        "flag@0.5_wrong_network": float(np.mean(raw[~y] < 0.5)) if (~y).any() else None,
+    }
+    head.meta = {"weights": Path(args.weights).name, "weights_sha256": file_sha256(args.weights),
+                 "select_sets": [str(d) for d in args.select], "calibrate_sets": [str(d) for d in args.calibrate],
+                 "l2": args.l2, "fit": report}
+    out = Path(args.out) if args.out else head_path_for(args.weights)
+    head.save(out)
+    print(json.dumps({"out": str(out), "select_w": head.select_w.round(4).tolist(),
+                      "cal_w": head.cal_w.round(4).tolist(), "cal_b": round(head.cal_b, 4), **report}, indent=1))
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

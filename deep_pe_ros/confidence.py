@@ -1,0 +1,233 @@
+"""The trust head: which candidate to choose, and how far to trust it, from Deep-PE plus consensus cues.
+
+Deep-PE's sigmoid ranks candidates but is not a probability off its training domain (design note
+§13.1: wrong poses at 0.63–0.99 on real scans). Two small logistic models sit on top of it, both fitted
+on *generated* data only (``benchmarks/trust/fit.py``) and shipped beside the weights they were fitted
+for (``deep_pe_<preset>.trust.json``):
+
+* **selection** — score_i = w·[Deep-PE logit, log support, inlier fraction, log CC / max CC] + b,
+  fitted listwise (softmax over each pair's shortlist, the correct candidates as targets). *Support* is
+  the number of shortlisted candidates within ``support_deg`` and ``support_voxels`` of candidate i:
+  correct poses are reached by many SC2-PCR seeds, wrong ones by few (§13.2).
+* **calibration** — confidence_i = σ(v·[score_i, ambiguity_i, log support_i, inlier fraction_i,
+  Deep-PE logit_i, best far confidence_i] + c), fitted as the probability that the *chosen* candidate is
+  correct, over generated validation pairs including failure scenes and pairs with no overlap.
+  *Ambiguity* is how far score_i stands above the best candidate that is *far* from i (not within the
+  support radius); a confident far alternative means the scene is ambiguous (§13.3).
+
+``confidence`` stays in [0, 1] and the pipeline keeps ``failed = confidence < λ`` plus its gates.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Dict, Optional, Sequence, Tuple
+
+import numpy as np
+
+SELECT_FEATURES = ("logit", "log_support", "inlier_fraction", "log_cc_rel")
+CALIBRATION_FEATURES = ("score", "ambiguity", "log_support", "inlier_fraction", "logit", "far_conf")
+FORMAT = "deep_pe_ros.trust/1"
+AMBIGUITY_CLIP = 10.0       # no far alternative at all = as unambiguous as it gets
+LOGIT_CLIP = 12.0
+
+
+class TrustError(RuntimeError):
+    """A trust-head file that cannot be used; the message names the file."""
+
+
+@dataclass
+class CandidateCues:
+    """Per-candidate evidence (all arrays of length S) and the S×S "near" relation."""
+
+    logit: np.ndarray
+    support: np.ndarray
+    inlier_fraction: np.ndarray
+    log_cc_rel: np.ndarray
+    conf: np.ndarray
+    near: np.ndarray
+
+    def select_matrix(self) -> np.ndarray:
+        return np.stack([self.logit, np.log(self.support), self.inlier_fraction, self.log_cc_rel], axis=1)
+
+
+def logit(p: np.ndarray) -> np.ndarray:
+    p = np.clip(np.asarray(p, np.float64), 1e-7, 1 - 1e-7)
+    return np.clip(np.log(p) - np.log1p(-p), -LOGIT_CLIP, LOGIT_CLIP)
+
+
+def sigmoid(x: np.ndarray) -> np.ndarray:
+    return 0.5 * (1.0 + np.tanh(0.5 * np.asarray(x, np.float64)))
+
+
+def near_matrix(R: np.ndarray, t: np.ndarray, max_deg: float, max_dist: float) -> np.ndarray:
+    """S×S: candidates i and j within ``max_deg`` rotation and ``max_dist`` translation of each other."""
+    R = np.asarray(R, np.float64).reshape(-1, 3, 3)
+    t = np.asarray(t, np.float64).reshape(-1, 3)
+    cos = np.clip((np.einsum("aij,bij->ab", R, R) - 1.0) / 2.0, -1.0, 1.0)
+    d2 = ((t[:, None, :] - t[None, :, :]) ** 2).sum(-1)
+    return (cos > np.cos(np.deg2rad(max_deg))) & (d2 < max_dist * max_dist)
+
+
+def candidate_cues(R: np.ndarray, t: np.ndarray, cc: np.ndarray, conf: np.ndarray, num_corr: int,
+                   voxel: float, support_deg: float = 10.0, support_voxels: float = 6.0) -> CandidateCues:
+    """Cues of S candidates (the shortlist): nothing here depends on anything but the candidates."""
+    cc = np.asarray(cc, np.float64).reshape(-1)
+    near = near_matrix(R, t, support_deg, support_voxels * voxel)
+    return CandidateCues(logit=logit(conf), support=near.sum(1).astype(np.float64),
+                         inlier_fraction=cc / max(int(num_corr), 1),
+                         log_cc_rel=np.log(np.maximum(cc, 1.0) / max(float(cc.max(initial=1.0)), 1.0)),
+                         conf=np.asarray(conf, np.float64).reshape(-1), near=near)
+
+
+def calibration_matrix(cues: CandidateCues, score: np.ndarray) -> np.ndarray:
+    """S×6 calibration inputs; ambiguity_i = score_i − best score of a candidate far from i."""
+    score = np.asarray(score, np.float64)
+    far = ~cues.near
+    has_far = far.any(1)
+    far_best = np.where(far, score[None, :], -np.inf).max(1)
+    amb = np.where(has_far, np.clip(score - far_best, -AMBIGUITY_CLIP, AMBIGUITY_CLIP), AMBIGUITY_CLIP)
+    far_conf = np.where(far, cues.conf[None, :], 0.0).max(1)
+    return np.stack([score, amb, np.log(cues.support), cues.inlier_fraction, cues.logit, far_conf], axis=1)
+
+
+@dataclass
+class TrustHead:
+    """Selection and calibration weights (see the module docstring); ``meta`` says what they were fitted on."""
+
+    select_w: np.ndarray
+    cal_w: np.ndarray
+    cal_b: float
+    support_deg: float = 10.0
+    support_voxels: float = 6.0
+    meta: Dict = field(default_factory=dict)
+
+    def cues(self, R, t, cc, conf, num_corr: int, voxel: float) -> CandidateCues:
+        return candidate_cues(R, t, cc, conf, num_corr, voxel, self.support_deg, self.support_voxels)
+
+    def score(self, cues: CandidateCues) -> np.ndarray:
+        return cues.select_matrix() @ self.select_w
+
+    def apply(self, cues: CandidateCues) -> Tuple[np.ndarray, np.ndarray]:
+        """(selection score, calibrated confidence) of every candidate."""
+        s = self.score(cues)
+        return s, sigmoid(calibration_matrix(cues, s) @ self.cal_w + self.cal_b)
+
+    def to_dict(self) -> dict:
+        return {"format": FORMAT, "select_features": list(SELECT_FEATURES), "select_w": self.select_w.tolist(),
+                "calibration_features": list(CALIBRATION_FEATURES), "cal_w": self.cal_w.tolist(),
+                "cal_b": float(self.cal_b), "support_deg": self.support_deg,
+                "support_voxels": self.support_voxels, "meta": self.meta}
+
+    def save(self, path) -> Path:
+        path = Path(path)
+        path.write_text(json.dumps(self.to_dict(), indent=1) + "\n")
+        return path
+
+    @classmethod
+    def load(cls, path) -> "TrustHead":
+        path = Path(path)
+        try:
+            d = json.loads(path.read_text())
+        except (OSError, ValueError) as e:
+            raise TrustError(f"trust head {path}: cannot be read ({type(e).__name__})") from None
+        if not isinstance(d, dict) or d.get("format") != FORMAT:
+            raise TrustError(f"trust head {path}: not a trust-head file (format {FORMAT!r} expected)")
+        try:
+            sw = np.asarray(d["select_w"], np.float64)
+            cw = np.asarray(d["cal_w"], np.float64)
+            head = cls(select_w=sw, cal_w=cw, cal_b=float(d["cal_b"]), support_deg=float(d["support_deg"]),
+                       support_voxels=float(d["support_voxels"]), meta=dict(d.get("meta") or {}))
+        except (KeyError, TypeError, ValueError) as e:
+            raise TrustError(f"trust head {path}: missing or bad field ({e})") from None
+        if (sw.shape != (len(SELECT_FEATURES),) or cw.shape != (len(CALIBRATION_FEATURES),)
+                or list(d.get("select_features", [])) != list(SELECT_FEATURES)
+                or list(d.get("calibration_features", [])) != list(CALIBRATION_FEATURES)):
+            raise TrustError(f"trust head {path}: features do not match this build")
+        if not (np.isfinite(sw).all() and np.isfinite(cw).all() and np.isfinite(head.cal_b)):
+            raise TrustError(f"trust head {path}: non-finite weights")
+        return head
+
+
+def head_path_for(weights: Path) -> Path:
+    """The head fitted for a weights file lives beside it: ``deep_pe_indoor.pt`` → ``deep_pe_indoor.trust.json``."""
+    weights = Path(weights)
+    return weights.with_name(weights.stem + ".trust.json")
+
+
+def file_sha256(path) -> str:
+    return hashlib.sha256(Path(path).read_bytes()).hexdigest()
+
+
+def resolve_head(setting: str, weights: Path) -> Optional[TrustHead]:
+    """``calibration`` parameter → head: ``auto`` = the file beside the weights if it exists and was
+    fitted for exactly these weights; ``none`` = raw network confidence; anything else = a head file.
+    """
+    if setting == "none":
+        return None
+    if setting in ("", "auto"):
+        path = head_path_for(weights)
+        if not path.exists():
+            return None
+        head = TrustHead.load(path)
+        want = head.meta.get("weights_sha256")
+        if want and Path(weights).exists() and want != file_sha256(weights):
+            return None                  # fitted for other weights: its calibration would be wrong
+        return head
+    return TrustHead.load(setting)
+
+
+# --- fitting (used by benchmarks/trust/fit.py; plain numpy/torch, no ROS) ------------------------------
+def fit_logistic(X: np.ndarray, y: np.ndarray, l2: float = 1e-2, iters: int = 100,
+                 sample_weight: Optional[np.ndarray] = None) -> Tuple[np.ndarray, float]:
+    """L2-regularised logistic regression by Newton's method (the bias is not penalised)."""
+    X = np.asarray(X, np.float64)
+    y = np.asarray(y, np.float64)
+    n, d = X.shape
+    w8 = np.ones(n) if sample_weight is None else np.asarray(sample_weight, np.float64)
+    w8 = w8 * (n / w8.sum())
+    A = np.c_[X, np.ones(n)]
+    theta = np.zeros(d + 1)
+    reg = np.full(d + 1, l2)
+    reg[-1] = 0.0
+    for _ in range(iters):
+        p = sigmoid(A @ theta)
+        g = A.T @ (w8 * (p - y)) / n + reg * theta
+        H = (A * (w8 * p * (1 - p))[:, None]).T @ A / n + np.diag(reg) + 1e-9 * np.eye(d + 1)
+        step = np.linalg.solve(H, g)
+        theta -= step
+        if np.abs(step).max() < 1e-10:
+            break
+    return theta[:-1], float(theta[-1])
+
+
+def fit_listwise(groups: Sequence[Tuple[np.ndarray, np.ndarray]], l2: float = 1e-3, iters: int = 200,
+                 init: Optional[np.ndarray] = None) -> np.ndarray:
+    """Weights w maximising Σ_pairs log Σ_{i correct} softmax(X w)_i (pairs with a correct candidate)."""
+    import torch
+
+    groups = [(np.asarray(X, np.float64), np.asarray(ok, bool)) for X, ok in groups if np.asarray(ok).any()]
+    if not groups:
+        raise ValueError("fit_listwise: no pair has a correct candidate")
+    d = groups[0][0].shape[1]
+    Xs = [torch.as_tensor(X) for X, _ in groups]
+    oks = [torch.as_tensor(ok) for _, ok in groups]
+    w = torch.zeros(d, dtype=torch.float64) if init is None else torch.as_tensor(init, dtype=torch.float64).clone()
+    w.requires_grad_(True)
+    opt = torch.optim.LBFGS([w], lr=1.0, max_iter=iters, line_search_fn="strong_wolfe")
+
+    def closure():
+        opt.zero_grad()
+        loss = w.new_zeros(())
+        for X, ok in zip(Xs, oks):
+            s = X @ w
+            loss = loss - (torch.logsumexp(s[ok], 0) - torch.logsumexp(s, 0))
+        loss = loss / len(Xs) + l2 * (w * w).sum()
+        loss.backward()
+        return loss
+
+    opt.step(closure)
+    return w.detach().numpy().copy()

@@ -1,0 +1,186 @@
+"""Object-scale data (laser-triangulation scans around statuettes) and the ``none`` hard-negative bin."""
+
+from __future__ import annotations
+
+import argparse
+import json
+
+import numpy as np
+import pytest
+from scipy.spatial import cKDTree
+
+from deep_pe_ros.data import BINS, VOXEL, add_cli, generate, iter_pairs, overlap_ratio, run_cli
+from deep_pe_ros.data.generate import KINDS, SPLITS
+from deep_pe_ros.data.objects import TriangulationScanner, icosphere, make_object
+from deep_pe_ros.data.pairs import ObjectParams
+from deep_pe_ros.data.primitives import MeshBuilder
+from deep_pe_ros.data.sensors import raycasting_scene
+
+
+def _files(d):
+    return {p.name: p.read_bytes() for p in sorted(d.iterdir())}
+
+
+@pytest.fixture(scope="module")
+def object_hi(tmp_path_factory):
+    return generate("object", "test", 3, 0, tmp_path_factory.mktemp("obj_hi"), bin="hi", progress=False)
+
+
+@pytest.fixture(scope="module")
+def object_lo(tmp_path_factory):
+    return generate("object", "test", 3, 0, tmp_path_factory.mktemp("obj_lo"), bin="lo", progress=False)
+
+
+@pytest.fixture(scope="module")
+def object_none(tmp_path_factory):
+    return generate("object", "test", 4, 0, tmp_path_factory.mktemp("obj_none"), bin="none", progress=False)
+
+
+# --- object pairs ----------------------------------------------------------------------------------
+@pytest.mark.parametrize("name,bin", [("object_hi", "hi"), ("object_lo", "lo")])
+def test_object_pairs_in_bin_and_fields(name, bin, request):
+    d = request.getfixturevalue(name)
+    man = json.loads((d / "manifest.json").read_text())
+    lo, hi = BINS[bin]
+    assert man["kind"] == "object" and man["voxel"] == VOXEL["object"] == 0.002 and man["num_pairs"] == 3
+    assert man["params"]["scanner"]["baseline"] == [0.05, 0.15]
+    for entry, pair in zip(man["pairs"], iter_pairs(d)):
+        assert pair["kind"] == "object" and pair["voxel"] == 0.002 and pair["sensor"] == {}
+        assert lo <= entry["overlap"] <= hi
+        assert abs(overlap_ratio(pair["src"], pair["tgt"], pair["T"], pair["voxel"]) - pair["overlap"]) < 1e-3
+        assert abs(entry["overlap"] - max(entry["overlap_src_tgt"], entry["overlap_tgt_src"])) < 1e-5
+        T = pair["T"]
+        assert T.dtype == np.float64 and T.shape == (4, 4)
+        assert np.allclose(T[:3, :3] @ T[:3, :3].T, np.eye(3), atol=1e-9) and np.linalg.det(T[:3, :3]) > 0
+        assert np.allclose(T[3], [0, 0, 0, 1])
+        for key in ("src", "tgt"):
+            pts = pair[key]
+            assert pts.dtype == np.float32 and pts.ndim == 2 and pts.shape[1] == 3
+            assert 500 <= len(pts) <= 40000 and np.isfinite(pts).all()
+            assert (pts[:, 2] > 0.05).all()  # scanner frame: in front of the camera, z forward
+            assert np.linalg.norm(pts, axis=1).max() < 1.5  # object-scale stand-off (<= 1 m)
+            assert np.ptp(pts, axis=0).max() < 0.35  # an 8-30 cm object
+
+
+@pytest.mark.parametrize("name", ["object_hi", "object_lo"])
+def test_object_ground_truth_brings_overlap_together(name, request):
+    voxel = VOXEL["object"]
+    for pair in iter_pairs(request.getfixturevalue(name)):
+        T = pair["T"]
+        s = pair["src"].astype(np.float64) @ T[:3, :3].T + T[:3, 3]
+        d, _ = cKDTree(pair["tgt"].astype(np.float64)).query(s)
+        near = d < 1.5 * voxel
+        assert near.mean() > 0.05
+        assert np.median(d[near]) < 2 * voxel
+        shifted = T.copy()
+        shifted[:3, 3] += [0.006, -0.004, 0.003]  # a few millimetres off
+        assert overlap_ratio(pair["src"], pair["tgt"], shifted, voxel) < 0.7 * pair["overlap"]
+
+
+def test_object_same_seed_same_bytes(tmp_path, object_hi):
+    again = generate("object", "test", 3, 0, tmp_path / "a", bin="hi", progress=False)
+    assert _files(again) == _files(object_hi)
+
+
+def test_object_scenes_differ_from_other_kinds_and_splits(tmp_path, object_hi):
+    assert "object" in KINDS
+    other = generate("object", "val", 1, 0, tmp_path / "v", bin="hi", progress=False)
+    man = json.loads((other / "manifest.json").read_text())
+    assert man["scene_seeds"][0] == SPLITS["val"]
+    a = next(iter_pairs(object_hi))
+    b = next(iter_pairs(other))
+    assert a["src"].shape != b["src"].shape or not np.array_equal(a["src"], b["src"])
+
+
+# --- shapes and scanner ----------------------------------------------------------------------------
+def test_objects_are_smooth_closed_and_object_sized():
+    V, F = icosphere(3)
+    assert np.allclose(np.linalg.norm(V, axis=1), 1.0) and len(F) == 20 * 4 ** 3
+    for seed in range(4):
+        obj = make_object(np.random.default_rng(seed))
+        ext = np.ptp(obj.vertices, axis=0).max()
+        assert 0.08 <= obj.size <= 0.30 and ext <= 1.5 * obj.size
+        assert obj.vertices[:, 2].min() > -0.02  # stands on z = 0 (a base plate may reach below)
+        e = obj.vertices[obj.triangles[:, [0, 1, 2]]] - obj.vertices[obj.triangles[:, [1, 2, 0]]]
+        assert np.median(np.linalg.norm(e, axis=-1)) < 0.004  # finely tessellated: millimetre-smooth
+
+
+def _wall_scene(occluder: bool):
+    mb = MeshBuilder()
+    mb.quad(np.array([[-1.0, -1.0, 0.5], [1.0, -1.0, 0.5], [1.0, 1.0, 0.5], [-1.0, 1.0, 0.5]]))
+    if occluder:  # a 2 cm tab in front of the laser (at x = +0.1), outside every camera ray
+        mb.quad(np.array([[0.09, -0.01, 0.05], [0.11, -0.01, 0.05], [0.11, 0.01, 0.05], [0.09, 0.01, 0.05]]))
+    return raycasting_scene(*mb.arrays())
+
+
+@pytest.mark.parametrize("occluder", [False, True])
+def test_scanner_needs_camera_and_laser_to_see_a_point(occluder):
+    scanner = TriangulationScanner()
+    p = scanner.render(_wall_scene(occluder), np.eye(4), np.random.default_rng(0), baseline=0.1, half_tan=0.3,
+                       spacing=0.002, distance=0.5, graze_deg=85.0, noise=0.0, holes=0, dropout=0.0)
+    assert np.allclose(p[:, 2], 0.5, atol=1e-5)  # camera frame, wall at depth 0.5
+    shadow = (p[:, 0] > 0.01) & (p[:, 0] < 0.14) & (np.abs(p[:, 1]) < 0.09)
+    lit = (p[:, 0] < -0.01) & (np.abs(p[:, 1]) < 0.09)
+    assert lit.sum() > 1000
+    if occluder:  # the camera sees the wall there, the laser does not reach it
+        assert shadow.sum() == 0
+    else:
+        assert shadow.sum() > 1000
+
+
+def test_scanner_grazing_cutoff_noise_and_holes():
+    scanner = TriangulationScanner()
+    mb = MeshBuilder()  # a plane tilted by 80 deg away from the camera
+    a = np.deg2rad(80.0)
+    u, n = np.array([np.cos(a), 0.0, np.sin(a)]), np.array([0.0, 1.0, 0.0])
+    c = np.array([0.0, 0.0, 0.5])
+    mb.quad(np.array([c - u - n, c + u - n, c + u + n, c - u + n]))
+    scene = raycasting_scene(*mb.arrays())
+    kw = dict(baseline=0.0, half_tan=0.02, spacing=0.0005, distance=0.5, holes=0, dropout=0.0, noise=0.0)
+    assert len(scanner.render(scene, np.eye(4), np.random.default_rng(0), graze_deg=75.0, **kw)) == 0
+    assert len(scanner.render(scene, np.eye(4), np.random.default_rng(0), graze_deg=85.0, **kw)) > 100
+    flat = _wall_scene(False)
+    kw.update(baseline=0.1, graze_deg=85.0, half_tan=0.2, spacing=0.002)
+    clean = scanner.render(flat, np.eye(4), np.random.default_rng(0), **kw)
+    kw.update(noise=0.0003, holes=3)
+    noisy = scanner.render(flat, np.eye(4), np.random.default_rng(0), **kw)
+    assert len(noisy) < len(clean)
+    assert 0.0002 < np.std(noisy[:, 2]) < 0.0004
+
+
+# --- the none bin ----------------------------------------------------------------------------------
+def test_object_none_bin(object_none):
+    man = json.loads((object_none / "manifest.json").read_text())
+    assert man["bin"] == "none" and man["num_pairs"] == 4 and BINS["none"] == (0.0, 0.02)
+    for entry, pair in zip(man["pairs"], iter_pairs(object_none)):
+        assert entry["overlap"] < 0.02
+        assert overlap_ratio(pair["src"], pair["tgt"], pair["T"], pair["voxel"]) < 0.02
+        assert np.allclose(pair["T"][:3, :3] @ pair["T"][:3, :3].T, np.eye(3), atol=1e-9)
+        assert len(pair["src"]) >= 500 and len(pair["tgt"]) >= 500
+    assert {e["tgt_object"] for e in man["pairs"]} <= {0, 1}
+
+
+@pytest.mark.parametrize("kind", ["indoor", "outdoor"])
+def test_none_bin_other_kinds(tmp_path, kind):
+    d = generate(kind, "test", 1, 0, tmp_path / kind, bin="none", progress=False)
+    man = json.loads((d / "manifest.json").read_text())
+    for entry, pair in zip(man["pairs"], iter_pairs(d)):
+        assert entry["overlap"] < 0.02 and pair["kind"] == kind
+        assert overlap_ratio(pair["src"], pair["tgt"], pair["T"], pair["voxel"]) < 0.02
+    if kind == "outdoor":
+        assert man["params"]["distance"]["none"] == [60.0, 150.0] and man["pairs"][0]["distance"] >= 60.0
+
+
+def test_outdoor_manifest_params_unchanged_outside_none():
+    from deep_pe_ros.data.pairs import OutdoorParams
+    assert set(OutdoorParams().to_dict()["distance"]) == {"hi", "lo", "any"}
+    assert set(ObjectParams().to_dict()) >= {"scanner", "size", "az_step_deg", "max_points"}
+
+
+def test_cli_object_none(tmp_path, capsys):
+    parser = argparse.ArgumentParser(prog="deep-pe")
+    add_cli(parser.add_subparsers(dest="command"))
+    args = parser.parse_args(["data", "generate", "--kind", "object", "--split", "train", "--pairs", "1",
+                              "--out", str(tmp_path / "g"), "--bin", "none", "--quiet"])
+    assert run_cli(args) == 0
+    assert "wrote 1 object pairs" in capsys.readouterr().out
