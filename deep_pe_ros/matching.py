@@ -28,26 +28,77 @@ def _knn(A: np.ndarray, B: np.ndarray, k: int, chunk: int = 4096):
     return idx, dist
 
 
+SELECTIONS = ("uniform", "ratio", "twoway", "spread", "twoway_spread")
+SPREAD_CELL_VOXELS = 10.0
+
+
+def _rank_in_cell(cells: np.ndarray, key: np.ndarray) -> np.ndarray:
+    """Rank of each row by ``key`` among the rows of its cell (0 = best of its cell)."""
+    order = np.lexsort((key, cells))
+    c = cells[order]
+    first = np.r_[0, np.nonzero(c[1:] != c[:-1])[0] + 1]
+    starts = np.repeat(first, np.diff(np.r_[first, len(c)]))
+    rank = np.empty(len(c), np.int64)
+    rank[order] = np.arange(len(c)) - starts
+    return rank
+
+
+def _keep_by_evidence(xyz: np.ndarray, ratio: np.ndarray, n: int, spread: bool, voxel: float) -> np.ndarray:
+    """Indices of the ``n`` most distinctive matches (lowest Lowe ratio d1/d2); with ``spread`` the best
+    of every 10-voxel cell of the source come first, so one textured corner cannot take every slot.
+    """
+    if spread and voxel > 0:
+        key = np.floor((xyz - xyz.min(0)) / (SPREAD_CELL_VOXELS * voxel)).astype(np.int64)
+        span = key.max(0) + 1
+        cells = (key[:, 0] * span[1] + key[:, 1]) * span[2] + key[:, 2]
+        order = np.lexsort((ratio, _rank_in_cell(cells, ratio)))
+    else:
+        order = np.argsort(ratio, kind="stable")
+    return np.sort(order[:n])
+
+
 def match(source: Features, target: Features, max_correspondences: int = 2500, mutual: bool = False,
-          k_rel: int = 0, seed: int = 0) -> Correspondences:
+          k_rel: int = 0, seed: int = 0, selection: str = "uniform") -> Correspondences:
     """Nearest target descriptor for every source keypoint (many-to-one allowed, as SC2-PCR does).
 
     With ``mutual`` only pairs that are each other's nearest neighbour survive. Above
-    ``max_correspondences`` a seeded uniform subset is kept rather than the first rows, which would be
-    spatially biased by the keypoint order. ``k_rel`` > 0 also keeps each source keypoint's k_rel feature
-    neighbours for FS-TCD.
+    ``max_correspondences`` the ``selection`` decides which are kept: ``uniform`` = a seeded uniform
+    subset (not the first rows, which would be spatially biased by the keypoint order); ``ratio`` = the
+    lowest feature-distance ratio to the second-best match; ``twoway`` = target→source matches join the
+    source→target ones before the ratio ranking; ``spread`` / ``twoway_spread`` rank within spatial
+    cells first. ``k_rel`` > 0 also keeps each source keypoint's k_rel feature neighbours for FS-TCD.
     """
-    k = max(1, k_rel)
+    if selection not in SELECTIONS:
+        raise ValueError(f"correspondence_selection: unknown {selection!r} (use {', '.join(SELECTIONS)})")
+    k = max(2 if selection != "uniform" else 1, k_rel)
     idx, dist = _knn(source.fpfh, target.fpfh, k)
     src = np.arange(len(source), dtype=np.int64)
     tgt = idx[:, 0].copy()
     fd = dist[:, 0].copy()
+    ratio = dist[:, 0] / np.maximum(dist[:, 1], 1e-6) if idx.shape[1] > 1 else np.zeros(len(src), np.float32)
+    two = selection.startswith("twoway")
+    back = None
+    if mutual or two:
+        back, bdist = _knn(target.fpfh, source.fpfh, 2 if two else 1)
     if mutual:
-        back, _ = _knn(target.fpfh, source.fpfh, 1)
         keep = back[tgt, 0] == src
-        src, tgt, fd = src[keep], tgt[keep], fd[keep]
+        src, tgt, fd, ratio = src[keep], tgt[keep], fd[keep], ratio[keep]
+    elif two:
+        # target→source matches that the source→target pass does not already hold
+        t_all = np.arange(len(target), dtype=np.int64)
+        s_back = back[:, 0]
+        new = tgt[s_back] != t_all
+        b_ratio = bdist[:, 0] / np.maximum(bdist[:, 1], 1e-6) if back.shape[1] > 1 else np.ones(len(t_all))
+        src = np.r_[src, s_back[new]]
+        tgt = np.r_[tgt, t_all[new]]
+        fd = np.r_[fd, bdist[new, 0]]
+        ratio = np.r_[ratio, b_ratio[new]]
     if len(src) > max_correspondences:
-        keep = np.sort(np.random.default_rng(seed).choice(len(src), max_correspondences, replace=False))
+        if selection == "uniform":
+            keep = np.sort(np.random.default_rng(seed).choice(len(src), max_correspondences, replace=False))
+        else:
+            keep = _keep_by_evidence(source.xyz[src], ratio, max_correspondences, selection.endswith("spread"),
+                                     source.voxel_size)
         src, tgt, fd = src[keep], tgt[keep], fd[keep]
     return Correspondences(src_idx=src, tgt_idx=tgt, P=source.xyz[src], Q=target.xyz[tgt], fdist=fd,
                            knn_idx=idx if k_rel else None, knn_dist=dist if k_rel else None)

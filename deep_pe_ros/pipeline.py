@@ -8,6 +8,7 @@ SLAM loop closure) among the registration's own candidates.
 
 from __future__ import annotations
 
+import hashlib
 import time
 from dataclasses import dataclass, field
 from typing import Dict, Optional, Union
@@ -19,7 +20,7 @@ from . import matching, sc2pcr, visibility
 from .clouds import clean
 from .config import Config, preset
 from .evaluators import Evaluator, PairContext, correspondence_count, get_evaluator
-from .structures import Candidates, Cloud, Result
+from .structures import Candidates, Cloud, Features, Result
 
 CloudLike = Union[Cloud, np.ndarray]
 
@@ -49,14 +50,19 @@ def _ms(t0: float) -> float:
 
 
 def prepare(source: CloudLike, target: CloudLike, config: Config, hypotheses: Optional[np.ndarray] = None,
-            need_knn: bool = False) -> Prepared:
-    """Features, correspondences and candidates for one pair; ``hypotheses`` (H×4×4) join the candidates."""
+            need_knn: bool = False, target_features: Optional[Features] = None) -> Prepared:
+    """Features, correspondences and candidates for one pair; ``hypotheses`` (H×4×4) join the candidates.
+
+    ``target_features``: the target's keypoints from an earlier pair with the same target (see
+    :class:`Pipeline`), which skips its FPFH and keeps its Deep-PE features and range image.
+    """
     src = _as_cloud(source, "source")
     tgt = _as_cloud(target, "target")
     timings = {}
     t0 = time.perf_counter()
     fs = feat.from_config(src.points, config, src.viewpoint, "source")
-    ft = feat.from_config(tgt.points, config, tgt.viewpoint, "target")
+    ft = target_features if target_features is not None else feat.from_config(tgt.points, config, tgt.viewpoint,
+                                                                              "target")
     timings["features"] = _ms(t0)
     t0 = time.perf_counter()
     k_rel = config.fs_tcd_k_rel if (need_knn or config.evaluator == "fs_tcd") else 0
@@ -157,6 +163,8 @@ class Pipeline:
                  warmup: bool = True):
         self._config = (config or preset("indoor")).validate()
         self._evaluator = evaluator or get_evaluator(self._config.evaluator, self._config)
+        self._target = None              # (key, Features) of the last target
+        self.target_reuses = 0
         if warmup:
             self.warmup()
 
@@ -195,11 +203,33 @@ class Pipeline:
     def evaluator(self) -> Evaluator:
         return self._evaluator
 
+    def _target_key(self, target: CloudLike) -> str:
+        """Identity of a target and of everything its keypoints depend on (points, frame, sensor, config)."""
+        c = target if isinstance(target, Cloud) else Cloud(points=np.asarray(target))
+        cfg = self._config
+        h = hashlib.blake2b(np.ascontiguousarray(c.points).view(np.uint8), digest_size=16)
+        h.update(repr((c.points.shape, str(c.points.dtype), c.frame,
+                       None if c.viewpoint is None else np.asarray(c.viewpoint).tolist(),
+                       sorted(c.sensor.items()) if isinstance(c.sensor, dict) else c.sensor,
+                       cfg.voxel_size, cfg.normal_radius, cfg.fpfh_radius, cfg.normal_max_nn, cfg.fpfh_max_nn,
+                       cfg.orient_normals, tuple(cfg.viewpoint), cfg.max_keypoints, cfg.seed)).encode())
+        return h.hexdigest()
+
     def register(self, source: CloudLike, target: CloudLike, hypotheses: Optional[np.ndarray] = None) -> Result:
+        """Register one pair. When ``target`` is the same as the last pair's (a keyframe, a latched map),
+        its keypoints, FPFH, Deep-PE features and range image are reused (``target_reuses`` counts it).
+        """
         t0 = time.perf_counter()
-        prep = prepare(source, target, self._config, hypotheses)
+        key = self._target_key(target)
+        cached = self._target[1] if self._target is not None and self._target[0] == key else None
+        prep = prepare(source, target, self._config, hypotheses, target_features=cached)
+        if cached is not None:
+            self.target_reuses += 1
+        else:
+            self._target = (key, prep.ctx.target)
         res = select(prep, self._evaluator, self._config)
         res.timings_ms["total"] = _ms(t0)
+        res.target_reused = cached is not None
         return res
 
     def verify(self, source: CloudLike, target: CloudLike, T_guess: np.ndarray):

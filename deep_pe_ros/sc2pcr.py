@@ -48,6 +48,43 @@ def _power_iteration(M, n_pow: int):
     return x[..., 0]
 
 
+def _topk_key(sc2, cols, seed_cols, n: int, comp=None):
+    """int64 ranking key: the seed itself first, then compatible j by SC² count and lower index, then
+    (only to fill a set of fewer than k1) incompatible j by lower index.
+
+    An exact integer key makes the k1 sets independent of how the counts were computed (dense GEMM or
+    gathered sparse sums) and of torch's unstable top-k tie order.
+    """
+    import torch
+
+    key = sc2.round().long() * (n + 1) + (n - cols)
+    if comp is not None:
+        key = torch.where(comp, key, -1 - cols)
+    return torch.where(cols == seed_cols[:, None], torch.full_like(key, torch.iinfo(torch.int64).max), key)
+
+
+def _consensus_sets(C, sd, d_thr: float, k1: int, chunk: int = 256):
+    """The k1 members of each seed's consensus set: top second-order compatibility SC²(s, j) = number
+    of correspondences tightly (< d_thr/2) compatible with both s and j, over the j compatible with s.
+
+    One S×N GEMM of the tight relation, in chunks of seeds so the S×N count matrix never exists whole.
+    (A gathered sparse sum over each seed's compatible set was measured 5-10x slower on the CPU than
+    this GEMM, which is 41 ms at N = 2500 and 190 ms at N = 5000 on two cores.)
+    """
+    import torch
+
+    N = C.shape[0]
+    Ht = (C < 0.5 * d_thr).float()
+    cols = torch.arange(N, device=C.device)[None, :]
+    out = torch.empty((len(sd), k1), dtype=torch.long, device=C.device)
+    for s0 in range(0, len(sd), chunk):
+        seeds = sd[s0:s0 + chunk]
+        sc2 = Ht[seeds] @ Ht
+        key = _topk_key(sc2, cols.expand_as(sc2), seeds, N, C[seeds] < d_thr)
+        out[s0:s0 + chunk] = torch.topk(key, k1, dim=1, sorted=True).indices
+    return out
+
+
 def generate(P: np.ndarray, Q: np.ndarray, d_thr: float, nms_radius: float, seed_ratio: float = 0.2,
              k1: int = 30, k2: int = 20, n_pow: int = 10, device: str = "auto") -> Candidates:
     """All S = ⌊seed_ratio·N⌋ candidate poses (source → target) for correspondences P[i] ↔ Q[i]."""
@@ -79,13 +116,7 @@ def generate(P: np.ndarray, Q: np.ndarray, d_thr: float, nms_radius: float, seed
         seeds = order[:S].astype(np.int64)
         sd = torch.as_tensor(seeds, device=dev)
 
-        Ht = (C < 0.5 * d_thr).float()
-        SC2 = Ht[sd] @ Ht                             # S×N counts of common tight neighbours
-        del Ht
-        SC2.mul_(C[sd] < d_thr)                       # zero unless seed and j are compatible
-        SC2[torch.arange(S, device=dev), sd] = float("inf")   # the seed anchors its own set
-        K1 = torch.topk(SC2, k1, dim=1, sorted=True).indices
-        del SC2
+        K1 = _consensus_sets(C, sd, d_thr, k1)
 
         # Stage 2: inside each k1 set, rank members by the anchor's row of the local second-order matrix.
         C1 = C[K1[:, :, None], K1[:, None, :]]        # S×k1×k1

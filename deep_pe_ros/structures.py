@@ -34,6 +34,9 @@ class Features:
     normals: np.ndarray   # (M, 3) float32
     fpfh: np.ndarray      # (M, 33) float32, rows of unit length
     voxel_size: float = 0.0
+    # Pose-independent work derived from these keypoints (Deep-PE's two-level features, range images),
+    # so a target reused across pairs (keyframe, latched map) is described once.
+    memo: dict = field(default_factory=dict, repr=False, compare=False)
 
     def __len__(self) -> int:
         return int(self.xyz.shape[0])
@@ -125,6 +128,7 @@ class Result:
     visibility: Optional[float] = None    # free-space violation share of ``transform`` (with a sensor model)
     raw_confidence: Optional[float] = None   # Deep-PE's network output for the chosen pose (before calibration)
     support: Optional[int] = None         # shortlisted candidates that agree with the chosen one
+    target_reused: bool = False           # the target's features came from an earlier pair (Pipeline)
 
     def candidate_score(self, index: int) -> Optional[float]:
         """Score of candidate ``index`` if it was on the shortlist."""

@@ -414,7 +414,13 @@ def pair_visibility(ctx, window: int = 1, override: Optional[dict] = None, max_p
         return p if E is None else (p - E[:3, 3]) @ E[:3, :3]
 
     if ts is not None:
-        timg = RangeImage.build(in_sensor(tc.points), ts, window, getattr(tc, "pixels", None))
+        memo = getattr(ctx.target, "memo", None)      # the target's image survives across pairs
+        mkey = ("range_image", key, repr(ts))
+        timg = memo.get(mkey) if memo is not None else None
+        if timg is None:
+            timg = RangeImage.build(in_sensor(tc.points), ts, window, getattr(tc, "pixels", None))
+            if memo is not None:
+                memo[mkey] = timg
         ss = cloud_sensor(sc, override) if (sc is not None and symmetric) else None
         simg = RangeImage.build(in_sensor(sc.points), ss, window, getattr(sc, "pixels", None)) \
             if ss is not None else None

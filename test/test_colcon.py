@@ -49,12 +49,15 @@ def _env(prefix: Path):
 def test_installed_layout(install):
     assert (install / "share" / "ament_index" / "resource_index" / "packages" / "deep_pe_ros").exists()
     assert (install / "share" / "deep_pe_ros" / "package.xml").exists()
-    for name in ("indoor.yaml", "outdoor.yaml", "register.launch.py"):
+    for name in ("indoor.yaml", "outdoor.yaml", "object.yaml", "register.launch.py"):
         assert (install / "share" / "deep_pe_ros" / "launch_configs" / name).exists(), name
     # The shipped Deep-PE weights travel with the package: nothing is downloaded at run time.
     site = next(install.glob("lib/python3*/site-packages"))
     assert (site / "deep_pe_ros" / "weights" / "deep_pe_indoor.pt").stat().st_size > 100_000
     assert (install / "share" / "deep_pe_ros" / "weights" / "deep_pe_indoor.pt").exists()
+    for preset in ("indoor", "outdoor"):         # every preset's weights and the trust head fitted for them
+        for suffix in (".pt", ".trust.json"):
+            assert (site / "deep_pe_ros" / "weights" / f"deep_pe_{preset}{suffix}").exists(), preset + suffix
 
 
 @pytest.mark.parametrize("exe", ["register_node", "deep-pe", "demo_publisher"])

@@ -72,8 +72,9 @@ def test_object_ground_truth_brings_overlap_together(name, request):
         near = d < 1.5 * voxel
         assert near.mean() > 0.05
         assert np.median(d[near]) < 2 * voxel
+        assert overlap_ratio(pair["src"], pair["tgt"], T, voxel) == pytest.approx(pair["overlap"], abs=1e-6)
         shifted = T.copy()
-        shifted[:3, 3] += [0.006, -0.004, 0.003]  # a few millimetres off
+        shifted[:3, 3] += [0.015, -0.010, 0.008]  # ten voxels off (smooth surfaces slide: not just a few)
         assert overlap_ratio(pair["src"], pair["tgt"], shifted, voxel) < 0.7 * pair["overlap"]
 
 

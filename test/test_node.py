@@ -119,7 +119,7 @@ def test_launch_file_compiles():
     py_compile.compile(str(LAUNCH / "register.launch.py"), doraise=True)
 
 
-@pytest.mark.parametrize("name", ["indoor.yaml", "outdoor.yaml"])
+@pytest.mark.parametrize("name", ["indoor.yaml", "outdoor.yaml", "object.yaml"])
 def test_params_file_keys_are_declared_parameters(name):
     """Load the YAML through --params-file into a real node; every key must arrive as declared."""
     import rclpy
@@ -425,6 +425,8 @@ class TestLatestTarget:
         processed = lambda: client.last_diag().get("pairs_processed") == "2"  # noqa: E731
         assert rh.wait_until(processed, 5.0), client.last_diag()
         assert client.last_diag()["target_clouds"] == "1"
+        # ...and was described once: the second pair reused its keypoints and FPFH
+        assert client.last_diag()["target_reuses"] == "1", client.last_diag()
 
     def test_demo_publisher_scores_the_node(self, latest_node, real):
         """`make demo` in small: the demo streams pairs with ground truth and scores every answer."""

@@ -76,3 +76,25 @@ def test_config_validation_and_scaling():
     assert preset("outdoor").inlier_threshold == pytest.approx(0.6)
     assert preset("outdoor").refine_threshold == pytest.approx(1.2)
     assert preset("indoor", inlier_threshold_m=0.07).inlier_threshold == pytest.approx(0.07)
+
+
+def test_unchanged_target_is_described_once(real_pair, one_torch_thread):
+    """Keyframe / latched-map use: the second pair against the same target reuses its keypoints, FPFH,
+    Deep-PE features and range image, and registers exactly as a fresh pipeline would.
+    """
+    from deep_pe_ros.pipeline import Pipeline
+    from deep_pe_ros.structures import Cloud
+
+    cfg = preset("indoor")
+    pipe = Pipeline(cfg, warmup=False)
+    tgt = Cloud(real_pair["tgt"], frame="map")
+    first = pipe.register(real_pair["src"], tgt)
+    src2 = real_pair["src"][::2]
+    second = pipe.register(src2, tgt)
+    assert not first.target_reused and second.target_reused and pipe.target_reuses == 1
+    fresh = Pipeline(cfg, warmup=False).register(src2, tgt)
+    assert np.allclose(second.transform, fresh.transform, atol=1e-6)
+    assert second.confidence == pytest.approx(fresh.confidence, abs=1e-6)
+    # another target (or the same points in another frame) is described anew
+    third = pipe.register(src2, Cloud(real_pair["tgt"], frame="other"))
+    assert not third.target_reused and pipe.target_reuses == 1

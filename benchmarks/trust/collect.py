@@ -43,7 +43,9 @@ def main(argv=None) -> int:
     args = ap.parse_args(argv)
     warnings.simplefilter("ignore")
     evs = {}
-    jobs = [(Path(d).name, f) for d in args.data for f in pair_files(Path(d))[:args.limit]]
+    # set name = parent_name (val/indoor_lo -> val_indoor_lo), so train and val sets never collide
+    jobs = [(f"{Path(d).resolve().parent.name}_{Path(d).name}", f) for d in args.data
+            for f in pair_files(Path(d))[:args.limit]]
     for set_name, f in tqdm(jobs, desc="cues", unit="pair"):
         out = Path(args.out) / set_name / (f.stem + ".npz")
         if out.exists():

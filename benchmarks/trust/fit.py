@@ -99,8 +99,8 @@ def main(argv=None) -> int:
     w, b = fit_logistic(X, y, l2=args.l2)
     head.cal_w, head.cal_b = w, b
     conf = 1.0 / (1.0 + np.exp(-(X @ w + b)))
-    ece_raw = expected_calibration_error(raw, y)[0]
-    ece_cal = expected_calibration_error(conf, y)[0]
+    ece_raw = expected_calibration_error(raw, y).ece
+    ece_cal = expected_calibration_error(conf, y).ece
     report = {
         "select_pairs": len(groups), "select_top1_network": top1(init), "select_top1_head": top1(head.select_w),
         "calibrate_pairs": int(len(y)), "calibrate_correct": int(y.sum()),

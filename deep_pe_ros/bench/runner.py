@@ -68,7 +68,10 @@ class _Evaluators:
         key = (row, cfg.preset)
         if key not in self.cache:
             name = "deep_pe" if row in self.weights else row
-            c = cfg.replace(evaluator=name, weights=self.weights.get(row, cfg.weights))
+            spec = self.weights.get(row, "")
+            weights, _, calibration = spec.partition("@")       # FILE[@auto|none|HEAD.trust.json]
+            c = cfg.replace(evaluator=name, weights=weights if row in self.weights else cfg.weights,
+                            calibration=calibration or cfg.calibration)
             try:
                 self.cache[key] = get_evaluator(name, c)
             except Exception as exc:
@@ -128,7 +131,8 @@ def _pair_record(pair: dict, set_name: str, opts: BenchOptions, evs: _Evaluators
         m = {"success": bool(success(res.transform)), "rre_deg": float(rre), "rte_m": float(rte),
              "confidence": res.confidence, "failed": bool(res.failed), "reason": reason, "gate": gate,
              "evaluation_ms": res.timings_ms.get("evaluation", 0.0), "refine_ms": res.timings_ms.get("refine", 0.0),
-             "violation": res.visibility}
+             "violation": res.visibility, "network_confidence": getattr(res, "raw_confidence", None),
+             "support": getattr(res, "support", None)}
         m["total_ms"] = sum(prep.timings_ms.values()) + m["evaluation_ms"] + m["refine_ms"]
         if res.best >= 0 and len(res.shortlist):
             m["chosen_correct"] = bool(ok_cands[res.best])
@@ -252,8 +256,9 @@ def add_cli(subparsers) -> None:
     p.add_argument("--deltas", default=",".join(map(str, DEFAULT_DELTAS)), help="δ values for RR vs δ")
     p.add_argument("--limit", type=int, help="at most the first N pairs per set, in manifest order (quick runs)")
     p.add_argument("--pairs", metavar="GLOB", help="only pairs whose file stem matches GLOB (e.g. 'dragon_*')")
-    p.add_argument("--extra-weights", action="append", default=[], metavar="NAME=FILE",
-                   help="an extra Deep-PE row with other weights (ablations); repeatable")
+    p.add_argument("--extra-weights", action="append", default=[], metavar="NAME=FILE[@CALIBRATION]",
+                   help="an extra Deep-PE row with other weights and optionally another trust head "
+                        "(auto, none or a .trust.json file), e.g. raw=W.pt@none; repeatable")
     p.add_argument("--max-correspondences", type=int, help="override the presets' correspondence cap")
     p.add_argument("--no-sensor", action="store_true",
                    help="ignore the sensor recorded in the pair files (fsv unavailable, no visibility channel)")

@@ -177,8 +177,40 @@ def _statue(rng: np.random.Generator, mb: MeshBuilder) -> int:
     return n
 
 
-def make_object(rng: np.random.Generator, size_range: tuple = (0.08, 0.30), plate_p: float = 0.3) -> ObjectMesh:
-    """A random smooth object (blob, superquadric or statue) scaled to ``size_range`` metres, on z = 0."""
+def vertex_normals(V: np.ndarray, F: np.ndarray) -> np.ndarray:
+    """Area-weighted unit vertex normals of a triangle mesh."""
+    fn = np.cross(V[F[:, 1]] - V[F[:, 0]], V[F[:, 2]] - V[F[:, 0]])
+    n = np.zeros_like(V)
+    for k in range(3):
+        np.add.at(n, F[:, k], fn)
+    return n / np.maximum(np.linalg.norm(n, axis=1, keepdims=True), 1e-12)
+
+
+def surface_detail(rng: np.random.Generator, V: np.ndarray, F: np.ndarray, rms: float,
+                   wavelength: tuple = (0.005, 0.04), terms: int = 32) -> np.ndarray:
+    """Displace vertices along their normals by a sum of plane waves of ``wavelength`` metres, part of
+    them ridged (|sin|): the millimetre relief (scales, folds, carving) that real statues have and that
+    FPFH at a few voxels needs; a smooth blob alone gives descriptors that match everywhere.
+    """
+    if rms <= 0:
+        return V
+    w = rng.normal(size=(terms, 3))
+    w *= (2 * np.pi / rng.uniform(*wavelength, terms) / np.linalg.norm(w, axis=1))[:, None]
+    ph = rng.uniform(0.0, 2 * np.pi, terms)
+    a = rng.uniform(0.3, 1.0, terms)
+    ridged = rng.random(terms) < 0.4
+    x = V @ w.T + ph
+    waves = np.where(ridged, 2.0 * (np.abs(np.sin(x)) - 2.0 / np.pi), np.sin(x))
+    h = waves @ a
+    h *= rms / max(float(h.std()), 1e-12)
+    return V + vertex_normals(V, F) * h[:, None]
+
+
+def make_object(rng: np.random.Generator, size_range: tuple = (0.08, 0.30), plate_p: float = 0.3,
+                detail: tuple = (0.0003, 0.002)) -> ObjectMesh:
+    """A random object (blob, superquadric or statue) scaled to ``size_range`` metres, on z = 0, with a
+    millimetre surface relief of rms drawn from ``detail`` (metres; (0, 0) = perfectly smooth).
+    """
     shape = SHAPES[int(rng.choice(3, p=[0.3, 0.2, 0.5]))]
     mb = MeshBuilder()
     if shape == "blob":
@@ -197,6 +229,8 @@ def make_object(rng: np.random.Generator, size_range: tuple = (0.08, 0.30), plat
     size = float(rng.uniform(*size_range))
     V *= size / float((V.max(0) - V.min(0)).max())
     V[:, :2] -= 0.5 * (V[:, :2].max(0) + V[:, :2].min(0))
+    V[:, 2] -= V[:, 2].min()
+    V = surface_detail(rng, V, F, float(rng.uniform(*detail)) if detail[1] > 0 else 0.0)
     V[:, 2] -= V[:, 2].min()
     plate = bool(rng.random() < plate_p)
     mb = MeshBuilder()
@@ -245,7 +279,7 @@ class TriangulationScanner:
     standoff: tuple = (0.3, 1.0)           # m, camera to object centre
     graze_deg: tuple = (70.0, 85.0)        # incidence beyond which nothing returns (camera and laser)
     noise: tuple = (0.00005, 0.0004)       # m, Gaussian range noise sigma
-    spacing: tuple = (0.001, 0.004)        # m, point spacing on the object (0.5-2 voxels of 2 mm)
+    spacing: tuple = (0.0004, 0.0016)      # m, point spacing on the object (0.2-0.8 voxels of 2 mm)
     holes: tuple = (0, 4)                  # random hole patches per scan (inclusive)
     hole_radius: tuple = (0.003, 0.015)    # m
     dropout: tuple = (0.0, 0.08)           # random missing-return fraction

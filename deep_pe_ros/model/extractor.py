@@ -167,6 +167,14 @@ class FPFHExtractor:
                 if cloud is not None and getattr(cloud, "viewpoint", None) is not None:
                     vp = cloud.viewpoint
             voxel = feats.voxel_size or cfg.voxel_size
-            out.append(self.describe(feats.xyz, feats.normals, feats.fpfh, voxel, vp))
+            memo = getattr(feats, "memo", None)
+            key = (self.key, voxel, None if vp is None else tuple(np.asarray(vp, np.float64).tolist()))
+            if memo is not None and key in memo:        # a target reused across pairs
+                out.append(memo[key])
+                continue
+            two = self.describe(feats.xyz, feats.normals, feats.fpfh, voxel, vp)
+            if memo is not None:
+                memo[key] = two
+            out.append(two)
         ctx.cache[self.key] = tuple(out)
         return ctx.cache[self.key]

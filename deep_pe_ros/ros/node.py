@@ -308,7 +308,7 @@ class RegisterNode(Node):
         self._last_target_key = None
         self._stats = dict(source_clouds=0, target_clouds=0, malformed_clouds=0, pairs_formed=0,
                            pairs_processed=0, pairs_dropped=0, pairs_failed=0, hypotheses_received=0,
-                           hypotheses_scored=0)
+                           hypotheses_scored=0, target_reuses=0)
         # Loop-closure hypotheses: waiting ones, recently registered pairs (for late hypotheses) and
         # verification jobs of such late hypotheses; one lock so a hypothesis is never missed.
         self._hyp_lock = threading.Lock()
@@ -637,6 +637,7 @@ class RegisterNode(Node):
         with self._cv:
             self._stats["pairs_processed"] += 1
             self._stats["pairs_failed"] += failed
+            self._stats["target_reuses"] += bool(getattr(res, "target_reused", False))
             self._last = dict(latency_ms=(time.monotonic() - pair.formed) * 1e3, confidence=conf,
                               failed=failed, reason=reason, timings=dict(res.timings_ms or {}),
                               correspondences=int(res.num_correspondences or 0), violation=res.visibility,
