@@ -5,17 +5,21 @@ Deep-PE's sigmoid ranks candidates but is not a probability off its training dom
 on *generated* data only (``benchmarks/trust/fit.py``) and shipped beside the weights they were fitted
 for (``deep_pe_<preset>.trust.json``):
 
-* **selection** — score_i = w·[Deep-PE logit, log support, inlier fraction, log CC / max CC] + b,
-  fitted listwise (softmax over each pair's shortlist, the correct candidates as targets). *Support* is
-  the number of shortlisted candidates within ``support_deg`` and ``support_voxels`` of candidate i:
-  correct poses are reached by many SC2-PCR seeds, wrong ones by few (§13.2).
+* **ranking score** — score_i = w·[Deep-PE logit, log support, inlier fraction, log CC / max CC],
+  fitted listwise on generated training pairs (softmax over each pair's shortlist, the correct
+  candidates as targets). *Support* is the number of shortlisted candidates within ``support_deg`` and
+  ``support_voxels`` of candidate i: correct poses are reached by many SC2-PCR seeds, wrong ones by few
+  (§13.2).
 * **calibration** — confidence_i = σ(v·[score_i, ambiguity_i, log support_i, inlier fraction_i,
-  Deep-PE logit_i, best far confidence_i] + c), fitted as the probability that the *chosen* candidate is
-  correct, over generated validation pairs including failure scenes and pairs with no overlap.
-  *Ambiguity* is how far score_i stands above the best candidate that is *far* from i (not within the
-  support radius); a confident far alternative means the scene is ambiguous (§13.3).
+  Deep-PE logit_i, best far confidence_i] + c), fitted (signs fixed by ``CALIBRATION_SIGNS``) as the
+  probability that the chosen candidate is correct, over generated validation pairs including failure
+  scenes and pairs with no overlap. *Ambiguity* is how far score_i stands above the best candidate that
+  is *far* from i (not within the support radius); a confident far alternative means the scene is
+  ambiguous (§13.3).
 
-``confidence`` stays in [0, 1] and the pipeline keeps ``failed = confidence < λ`` plus its gates.
+The pipeline chooses the candidate with the highest calibrated confidence (on generated object scans
+that beat the network's own ranking by 17 points, on generated rooms it tied), ``confidence`` stays in
+[0, 1] and ``failed = confidence < λ`` plus the pipeline's gates.
 """
 
 from __future__ import annotations
@@ -112,7 +116,9 @@ class TrustHead:
         return cues.select_matrix() @ self.select_w
 
     def apply(self, cues: CandidateCues) -> Tuple[np.ndarray, np.ndarray]:
-        """(selection score, calibrated confidence) of every candidate."""
+        """(network-side ranking score, calibrated confidence) of every candidate; the pipeline chooses
+        the candidate with the highest calibrated confidence.
+        """
         s = self.score(cues)
         return s, sigmoid(calibration_matrix(cues, s) @ self.cal_w + self.cal_b)
 
@@ -152,43 +158,59 @@ class TrustHead:
         return head
 
 
-def head_path_for(weights: Path) -> Path:
-    """The head fitted for a weights file lives beside it: ``deep_pe_indoor.pt`` → ``deep_pe_indoor.trust.json``."""
+def head_path_for(weights: Path, preset: Optional[str] = None) -> Path:
+    """The head fitted for a weights file lives beside it: ``deep_pe_indoor.pt`` → ``deep_pe_indoor.trust.json``;
+    one fitted for the same weights on another kind of data names the preset: ``deep_pe_indoor.object.trust.json``.
+    """
     weights = Path(weights)
-    return weights.with_name(weights.stem + ".trust.json")
+    return weights.with_name(weights.stem + (f".{preset}" if preset else "") + ".trust.json")
 
 
 def file_sha256(path) -> str:
     return hashlib.sha256(Path(path).read_bytes()).hexdigest()
 
 
-def resolve_head(setting: str, weights: Path) -> Optional[TrustHead]:
-    """``calibration`` parameter → head: ``auto`` = the file beside the weights if it exists and was
-    fitted for exactly these weights; ``none`` = raw network confidence; anything else = a head file.
+def resolve_head(setting: str, weights: Path, preset: Optional[str] = None) -> Optional[TrustHead]:
+    """``calibration`` parameter → head: ``auto`` = the file beside the weights for this preset (else the
+    weights' own) if it exists and was fitted for exactly these weights; ``none`` = raw network
+    confidence; anything else = a head file.
     """
     if setting == "none":
         return None
     if setting in ("", "auto"):
-        path = head_path_for(weights)
-        if not path.exists():
-            return None
-        head = TrustHead.load(path)
-        want = head.meta.get("weights_sha256")
-        if want and Path(weights).exists() and want != file_sha256(weights):
-            return None                  # fitted for other weights: its calibration would be wrong
-        return head
+        for path in ([head_path_for(weights, preset)] if preset else []) + [head_path_for(weights)]:
+            if not path.exists():
+                continue
+            head = TrustHead.load(path)
+            want = head.meta.get("weights_sha256")
+            if want and Path(weights).exists() and want != file_sha256(weights):
+                continue                 # fitted for other weights: its calibration would be wrong
+            return head
+        return None
     return TrustHead.load(setting)
 
 
 # --- fitting (used by benchmarks/trust/fit.py; plain numpy/torch, no ROS) ------------------------------
+# Direction in which each calibration cue can only raise the probability of a correct pose (+1) or
+# lower it (-1): more agreement, a wider margin, more inliers, a higher network score are never evidence
+# *against* the pose, a confident far-away alternative never evidence *for* it. Fitting under these
+# signs keeps a head fitted on generated data from learning a quirk of it that flips on real scans.
+CALIBRATION_SIGNS = (1, 1, 1, 1, 1, -1)
+
+
 def fit_logistic(X: np.ndarray, y: np.ndarray, l2: float = 1e-2, iters: int = 100,
-                 sample_weight: Optional[np.ndarray] = None) -> Tuple[np.ndarray, float]:
-    """L2-regularised logistic regression by Newton's method (the bias is not penalised)."""
+                 sample_weight: Optional[np.ndarray] = None,
+                 signs: Optional[Sequence[int]] = None) -> Tuple[np.ndarray, float]:
+    """L2-regularised logistic regression (the bias is not penalised): Newton's method, or bounded
+    L-BFGS when ``signs`` fixes the sign of some weights (0 = free).
+    """
     X = np.asarray(X, np.float64)
     y = np.asarray(y, np.float64)
     n, d = X.shape
     w8 = np.ones(n) if sample_weight is None else np.asarray(sample_weight, np.float64)
     w8 = w8 * (n / w8.sum())
+    if signs is not None:
+        return _fit_logistic_signed(X, y, w8, l2, signs)
     A = np.c_[X, np.ones(n)]
     theta = np.zeros(d + 1)
     reg = np.full(d + 1, l2)
@@ -202,6 +224,24 @@ def fit_logistic(X: np.ndarray, y: np.ndarray, l2: float = 1e-2, iters: int = 10
         if np.abs(step).max() < 1e-10:
             break
     return theta[:-1], float(theta[-1])
+
+
+def _fit_logistic_signed(X, y, w8, l2, signs) -> Tuple[np.ndarray, float]:
+    from scipy.optimize import minimize
+
+    n, d = X.shape
+    A = np.c_[X, np.ones(n)]
+    reg = np.r_[np.full(d, l2), 0.0]
+
+    def f(theta):
+        z = A @ theta
+        p = sigmoid(z)
+        loss = np.sum(w8 * (np.logaddexp(0.0, z) - y * z)) / n + 0.5 * np.sum(reg * theta * theta)
+        return loss, A.T @ (w8 * (p - y)) / n + reg * theta
+
+    bounds = [(0.0, None) if s > 0 else (None, 0.0) if s < 0 else (None, None) for s in signs] + [(None, None)]
+    r = minimize(f, np.zeros(d + 1), jac=True, method="L-BFGS-B", bounds=bounds, options={"maxiter": 1000})
+    return r.x[:-1], float(r.x[-1])
 
 
 def fit_listwise(groups: Sequence[Tuple[np.ndarray, np.ndarray]], l2: float = 1e-3, iters: int = 200,

@@ -108,6 +108,10 @@ def test_resolve_head_uses_the_sidecar_only_for_its_own_weights(tmp_path):
     w.write_bytes(b"other weights")                               # retrained: the old head is stale
     assert C.resolve_head("auto", w) is None
     assert C.resolve_head(str(C.head_path_for(w)), w) is not None  # an explicit file is taken as given
+    w.write_bytes(b"weights")
+    _head(meta={"weights_sha256": C.file_sha256(w)}, support_deg=5.0).save(C.head_path_for(w, "object"))
+    assert C.resolve_head("auto", w, "object").support_deg == 5.0    # a preset's own head comes first
+    assert C.resolve_head("auto", w, "indoor").support_deg == 10.0   # else the weights' head
 
 
 def test_shipped_heads_load_for_their_weights():
@@ -116,7 +120,22 @@ def test_shipped_heads_load_for_their_weights():
     heads = sorted(WEIGHTS_DIR.glob("*.trust.json"))
     assert heads, "no trust head shipped"
     for h in heads:
-        weights = h.with_name(h.name.replace(".trust.json", ".pt"))
-        head = C.resolve_head("auto", weights)
+        stem, *preset = h.name[:-len(".trust.json")].split(".")
+        weights = h.with_name(stem + ".pt")
+        head = C.resolve_head("auto", weights, preset[0] if preset else None)
         assert head is not None, f"{h.name} was not fitted for {weights.name}"
         assert head.meta["calibrate_sets"] and not any("real" in s for s in head.meta["calibrate_sets"])
+
+
+def test_sign_constrained_fit_keeps_the_prior_direction():
+    """A cue that is noise in the fitting data (here anti-correlated by chance) gets weight 0, not a
+    negative one that would flip its meaning on data from another domain."""
+    rng = np.random.default_rng(5)
+    X = rng.normal(size=(600, 2))
+    y = rng.random(600) < C.sigmoid(2.0 * X[:, 0] - 0.7 * X[:, 1])
+    free, _ = C.fit_logistic(X, y, l2=0.0)
+    signed, _ = C.fit_logistic(X, y, l2=0.0, signs=(1, 1))
+    assert free[1] < -0.3 and signed[1] == pytest.approx(0.0, abs=1e-6) and signed[0] > 1.0
+    same, b = C.fit_logistic(X, y, l2=0.0, signs=(0, 0))          # unconstrained L-BFGS = Newton
+    w_n, b_n = C.fit_logistic(X, y, l2=0.0)
+    assert np.allclose(same, w_n, atol=1e-3) and b == pytest.approx(b_n, abs=1e-3)

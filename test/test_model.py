@@ -334,6 +334,21 @@ def test_default_weights_path_falls_back_to_indoor(tmp_path, monkeypatch):
     with warnings.catch_warnings():
         warnings.simplefilter("error")
         assert W.default_weights_path("outdoor") == tmp_path / "deep_pe_outdoor.pt"
+        assert W.default_weights_path("object") == tmp_path / "deep_pe_indoor.pt"   # by design, no warning
+
+
+def test_every_preset_has_shipped_weights_and_a_trust_head():
+    from deep_pe_ros.config import PRESETS
+    from deep_pe_ros.confidence import resolve_head
+
+    for name in PRESETS:
+        with warnings.catch_warnings():
+            warnings.simplefilter("error")
+            path = W.default_weights_path(name)
+        assert path.exists(), name
+        head = resolve_head("auto", path, name)
+        assert head is not None, f"no trust head for preset {name}"
+        assert name in " ".join(head.meta["calibrate_sets"]), (name, head.meta["calibrate_sets"])
 
 
 # ------------------------------------------------------------------------------------------------

@@ -21,6 +21,8 @@ def main(argv=None) -> int:
     ap.add_argument("cues", nargs="+")
     ap.add_argument("--head", help="trust-head JSON (default: raw Deep-PE)")
     ap.add_argument("--lam", type=float, default=0.5)
+    ap.add_argument("--pick", choices=("score", "confidence"), default="confidence",
+                    help="choose by the calibrated confidence (as shipped) or by the ranking score")
     args = ap.parse_args(argv)
     head = TrustHead.load(args.head) if args.head else None
     for d in args.cues:
@@ -38,7 +40,7 @@ def main(argv=None) -> int:
             else:
                 cues = shortlist_cues(head, p)
                 s, cal = head.apply(cues)
-                i = int(np.argmax(s))
+                i = int(np.argmax(s if args.pick == "score" else cal))
                 c = float(cal[i])
             cc_ok = bool(p["ok_sl"][int(np.argmax(p["cc"][sl]))])
             rows.append((float(p["overlap"]), str(p["kind"]), bool(p["ok_sl"][i]), p["any_ok"], c, cc_ok))

@@ -21,6 +21,7 @@ import numpy as np
 
 from deep_pe_ros.confidence import (
     CALIBRATION_FEATURES,
+    CALIBRATION_SIGNS,
     SELECT_FEATURES,
     TrustHead,
     calibration_matrix,
@@ -54,15 +55,19 @@ def shortlist_cues(head: TrustHead, p):
     return head.cues(p["R"][sl], p["t"][sl], p["cc"][sl], p["conf"][sl], int(p["N"]), float(p["voxel"]))
 
 
-def chosen(head: TrustHead, pairs):
-    """Per pair with candidates: (calibration row of the chosen candidate, its label, raw conf, set)."""
+def chosen(head: TrustHead, pairs, by_confidence: bool = False):
+    """Per pair with candidates: (calibration row of the chosen candidate, its label, raw conf, set).
+
+    The chosen one is the ranking score's best, or (``by_confidence``, as at inference) the candidate
+    with the highest calibrated confidence under the head's current calibration weights.
+    """
     X, y, raw, sets = [], [], [], []
     for p in pairs:
         if len(p["shortlist"]) == 0:
             continue
         cues = shortlist_cues(head, p)
-        s = head.score(cues)
-        i = int(np.argmax(s))
+        s, cal = head.apply(cues)
+        i = int(np.argmax(cal if by_confidence else s))
         X.append(calibration_matrix(cues, s)[i])
         y.append(bool(p["ok_sl"][i]))
         raw.append(float(cues.conf[i]))
@@ -76,7 +81,9 @@ def main(argv=None) -> int:
     ap.add_argument("--select", nargs="+", required=True)
     ap.add_argument("--calibrate", nargs="+", required=True)
     ap.add_argument("--out")
+    ap.add_argument("--preset", help="fit for this preset's data: writes WEIGHTS_STEM.PRESET.trust.json")
     ap.add_argument("--l2", type=float, default=1e-2)
+    ap.add_argument("--free-signs", action="store_true", help="no sign constraints on the calibration weights")
     ap.add_argument("--support-deg", type=float, default=10.0)
     ap.add_argument("--support-voxels", type=float, default=6.0)
     args = ap.parse_args(argv)
@@ -95,9 +102,13 @@ def main(argv=None) -> int:
     def top1(w):
         return float(np.mean([ok[int(np.argmax(X @ w))] for X, ok in groups if ok.any()]))
 
+    signs = None if args.free_signs else CALIBRATION_SIGNS
     X, y, raw, sets = chosen(head, cal_pairs)
-    w, b = fit_logistic(X, y, l2=args.l2)
-    head.cal_w, head.cal_b = w, b
+    head.cal_w, head.cal_b = fit_logistic(X, y, l2=args.l2, signs=signs)
+    for _ in range(3):     # inference picks the most confident candidate: calibrate on that choice
+        X, y, raw, sets = chosen(head, cal_pairs, by_confidence=True)
+        head.cal_w, head.cal_b = fit_logistic(X, y, l2=args.l2, signs=signs)
+    w, b = head.cal_w, head.cal_b
     conf = 1.0 / (1.0 + np.exp(-(X @ w + b)))
     ece_raw = expected_calibration_error(raw, y).ece
     ece_cal = expected_calibration_error(conf, y).ece
@@ -111,8 +122,8 @@ def main(argv=None) -> int:
     }
     head.meta = {"weights": Path(args.weights).name, "weights_sha256": file_sha256(args.weights),
                  "select_sets": [str(d) for d in args.select], "calibrate_sets": [str(d) for d in args.calibrate],
-                 "l2": args.l2, "fit": report}
-    out = Path(args.out) if args.out else head_path_for(args.weights)
+                 "l2": args.l2, "signs": None if args.free_signs else list(CALIBRATION_SIGNS), "fit": report}
+    out = Path(args.out) if args.out else head_path_for(args.weights, args.preset)
     head.save(out)
     print(json.dumps({"out": str(out), "select_w": head.select_w.round(4).tolist(),
                       "cal_w": head.cal_w.round(4).tolist(), "cal_b": round(head.cal_b, 4), **report}, indent=1))

@@ -44,8 +44,8 @@ def _threads(n: int, device: torch.device):
 
 class DeepPEEvaluator(Evaluator):
     """Network confidences of the candidates, turned by the trust head (when one is fitted for these
-    weights, ``calibration: auto``) into a selection score and a calibrated confidence; with
-    ``calibration: none`` the raw sigmoid is both score and confidence.
+    weights, ``calibration: auto``) into calibrated confidences, which are both the score the pipeline
+    chooses by and the reported confidence; with ``calibration: none`` the raw sigmoid is both.
     """
 
     name = "deep_pe"
@@ -61,7 +61,7 @@ class DeepPEEvaluator(Evaluator):
         self.model, self.meta = load_weights(self.path, self.device)
         self.arch = self.model.arch
         self.extractor = self.arch.extractor()
-        self.head = resolve_head(getattr(config, "calibration", "auto"), self.path)
+        self.head = resolve_head(getattr(config, "calibration", "auto"), self.path, config.preset)
         self.chunk = int(chunk)
         self._token = next(_TOKENS)     # cache key of this model's per-pair encodings
 
@@ -111,9 +111,9 @@ class DeepPEEvaluator(Evaluator):
         cfg = ctx.config
         cc = correspondence_count(ctx.residuals(candidates), cfg.inlier_threshold)
         cues = self.head.cues(candidates.R, candidates.t, cc, conf, len(ctx.corr), cfg.voxel_size)
-        score, calibrated = self.head.apply(cues)
+        _, calibrated = self.head.apply(cues)        # choose the candidate most likely to be correct
         timings["trust"] = (time.perf_counter() - t0) * 1e3
-        return Scores(score=score, confidence=calibrated, timings_ms=timings, raw_confidence=conf,
+        return Scores(score=calibrated, confidence=calibrated.copy(), timings_ms=timings, raw_confidence=conf,
                       support=cues.support)
 
 

@@ -106,11 +106,17 @@ def load_weights(path, device="cpu") -> Tuple[DeepPENet, dict]:
     return unpack(read_file(path), path, device)
 
 
+# The network each preset uses. Objects share the indoor network (fine-tuning it on generated object
+# scans did not beat it on the real dev set, benchmarks/real_dev) with a trust head of their own
+# (deep_pe_indoor.object.trust.json, fitted on generated object scans).
+PRESET_WEIGHTS = {"indoor": "deep_pe_indoor.pt", "outdoor": "deep_pe_outdoor.pt", "object": "deep_pe_indoor.pt"}
+
+
 def default_weights_path(preset: str = "indoor") -> Path:
-    """The shipped file for a preset; outdoor falls back to indoor (with a warning) when absent."""
-    path = WEIGHTS_DIR / f"deep_pe_{preset}.pt"
-    if preset != "indoor" and not path.exists():
-        fallback = WEIGHTS_DIR / "deep_pe_indoor.pt"
+    """The shipped file for a preset; one that is absent falls back to indoor (with a warning)."""
+    path = WEIGHTS_DIR / PRESET_WEIGHTS.get(preset, f"deep_pe_{preset}.pt")
+    fallback = WEIGHTS_DIR / "deep_pe_indoor.pt"
+    if path != fallback and not path.exists():
         warnings.warn(f"Deep-PE: no {path.name} shipped, using {fallback.name} for preset {preset!r}",
                       stacklevel=2)
         return fallback
