@@ -129,7 +129,8 @@ def test_shipped_heads_load_for_their_weights():
 
 def test_sign_constrained_fit_keeps_the_prior_direction():
     """A cue that is noise in the fitting data (here anti-correlated by chance) gets weight 0, not a
-    negative one that would flip its meaning on data from another domain."""
+    negative one that would flip its meaning on data from another domain.
+    """
     rng = np.random.default_rng(5)
     X = rng.normal(size=(600, 2))
     y = rng.random(600) < C.sigmoid(2.0 * X[:, 0] - 0.7 * X[:, 1])

@@ -338,8 +338,8 @@ def test_default_weights_path_falls_back_to_indoor(tmp_path, monkeypatch):
 
 
 def test_every_preset_has_shipped_weights_and_a_trust_head():
-    from deep_pe_ros.config import PRESETS
     from deep_pe_ros.confidence import resolve_head
+    from deep_pe_ros.config import PRESETS
 
     for name in PRESETS:
         with warnings.catch_warnings():
