@@ -84,6 +84,8 @@ def main(argv=None) -> int:
     ap.add_argument("--preset", help="fit for this preset's data: writes WEIGHTS_STEM.PRESET.trust.json")
     ap.add_argument("--l2", type=float, default=1e-2)
     ap.add_argument("--free-signs", action="store_true", help="no sign constraints on the calibration weights")
+    ap.add_argument("--logit-jitter", type=float, default=0.0,
+                    help="repeat calibration rows with the network logit shifted by N(0, J^2) (robustness)")
     ap.add_argument("--support-deg", type=float, default=10.0)
     ap.add_argument("--support-voxels", type=float, default=6.0)
     args = ap.parse_args(argv)
@@ -103,11 +105,27 @@ def main(argv=None) -> int:
         return float(np.mean([ok[int(np.argmax(X @ w))] for X, ok in groups if ok.any()]))
 
     signs = None if args.free_signs else CALIBRATION_SIGNS
+
+    def fit_rows(X, y):
+        # Logit jitter: the network's output scale is what moves most off its training domain (real
+        # correct poses at 0.90 where generated ones sit at 0.99), so every row is repeated with its
+        # logit (and the ranking score's share of it) shifted by N(0, jitter²): the fit cannot lean on
+        # the logit's exact level alone and must use the consensus cues as well.
+        if args.logit_jitter > 0:
+            rng = np.random.default_rng(0)
+            k = 8
+            d = rng.normal(0.0, args.logit_jitter, (k, len(X)))
+            Xs = np.repeat(X[None], k, 0)
+            Xs[:, :, CALIBRATION_FEATURES.index("logit")] += d
+            Xs[:, :, CALIBRATION_FEATURES.index("score")] += head.select_w[0] * d
+            X, y = np.concatenate([X, Xs.reshape(-1, X.shape[1])]), np.concatenate([y, np.tile(y, k)])
+        return fit_logistic(X, y, l2=args.l2, signs=signs)
+
     X, y, raw, sets = chosen(head, cal_pairs)
-    head.cal_w, head.cal_b = fit_logistic(X, y, l2=args.l2, signs=signs)
+    head.cal_w, head.cal_b = fit_rows(X, y)
     for _ in range(3):     # inference picks the most confident candidate: calibrate on that choice
         X, y, raw, sets = chosen(head, cal_pairs, by_confidence=True)
-        head.cal_w, head.cal_b = fit_logistic(X, y, l2=args.l2, signs=signs)
+        head.cal_w, head.cal_b = fit_rows(X, y)
     w, b = head.cal_w, head.cal_b
     conf = 1.0 / (1.0 + np.exp(-(X @ w + b)))
     ece_raw = expected_calibration_error(raw, y).ece
@@ -122,7 +140,7 @@ def main(argv=None) -> int:
     }
     head.meta = {"weights": Path(args.weights).name, "weights_sha256": file_sha256(args.weights),
                  "select_sets": [str(d) for d in args.select], "calibrate_sets": [str(d) for d in args.calibrate],
-                 "l2": args.l2, "signs": None if args.free_signs else list(CALIBRATION_SIGNS), "fit": report}
+                 "l2": args.l2, "logit_jitter": args.logit_jitter, "signs": None if args.free_signs else list(CALIBRATION_SIGNS), "fit": report}
     out = Path(args.out) if args.out else head_path_for(args.weights, args.preset)
     head.save(out)
     print(json.dumps({"out": str(out), "select_w": head.select_w.round(4).tolist(),
