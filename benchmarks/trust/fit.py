@@ -140,7 +140,8 @@ def main(argv=None) -> int:
     }
     head.meta = {"weights": Path(args.weights).name, "weights_sha256": file_sha256(args.weights),
                  "select_sets": [str(d) for d in args.select], "calibrate_sets": [str(d) for d in args.calibrate],
-                 "l2": args.l2, "logit_jitter": args.logit_jitter, "signs": None if args.free_signs else list(CALIBRATION_SIGNS), "fit": report}
+                 "l2": args.l2, "logit_jitter": args.logit_jitter,
+                 "signs": None if args.free_signs else list(CALIBRATION_SIGNS), "fit": report}
     out = Path(args.out) if args.out else head_path_for(args.weights, args.preset)
     head.save(out)
     print(json.dumps({"out": str(out), "select_w": head.select_w.round(4).tolist(),
