@@ -17,9 +17,9 @@ for (``deep_pe_<preset>.trust.json``):
   is *far* from i (not within the support radius); a confident far alternative means the scene is
   ambiguous (§13.3).
 
-The pipeline chooses the candidate with the highest calibrated confidence (on generated object scans
-that beat the network's own ranking by 17 points, on generated rooms it tied), ``confidence`` stays in
-[0, 1] and ``failed = confidence < λ`` plus the pipeline's gates.
+The pipeline chooses the candidate with the highest calibrated confidence (on generated object val
+scans that beat the network's own ranking by 17–18 points, on generated rooms it tied or gained 1–2),
+``confidence`` stays in [0, 1] and ``failed = confidence < λ`` plus the pipeline's gates.
 """
 
 from __future__ import annotations

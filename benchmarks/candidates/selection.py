@@ -9,7 +9,6 @@ same SC2-PCR and the δ shortlist, and reports mean inlier ratio, oracle and ora
 from __future__ import annotations
 
 import argparse
-import json
 import time
 import warnings
 from pathlib import Path
@@ -21,16 +20,10 @@ from deep_pe_ros import features as feat
 from deep_pe_ros import matching, sc2pcr
 from deep_pe_ros.config import preset
 from deep_pe_ros.data import load_pair
+from deep_pe_ros.data.store import pair_paths
 from deep_pe_ros.evaluators import correspondence_count
 from deep_pe_ros.metrics import inlier_ratio, is_success
 from deep_pe_ros.pipeline import shortlist
-
-
-def pair_files(d: Path):
-    man = d / "manifest.json"
-    if man.exists():
-        return [d / p["file"] for p in json.loads(man.read_text())["pairs"]]
-    return sorted(d.glob("*.npz"))
 
 
 def main(argv=None) -> int:
@@ -45,7 +38,7 @@ def main(argv=None) -> int:
     variants = args.variants.split(",")
     for d in args.data:
         stats = {v: [] for v in variants}
-        files = pair_files(Path(d))[:args.limit]
+        files = pair_paths(d, "*.npz")[:args.limit]
         for f in tqdm(files, desc=Path(d).name, leave=False):
             p = load_pair(f)
             if args.lo_only and not p["overlap"] < 0.3:

@@ -20,17 +20,11 @@ from tqdm import tqdm
 
 from deep_pe_ros.config import preset
 from deep_pe_ros.data import load_pair
+from deep_pe_ros.data.store import pair_paths
 from deep_pe_ros.evaluators import get_evaluator
 from deep_pe_ros.metrics import is_success
 from deep_pe_ros.pipeline import prepare, shortlist
 from deep_pe_ros.structures import Cloud
-
-
-def pair_files(d: Path):
-    man = d / "manifest.json"
-    if man.exists():
-        return [d / p["file"] for p in json.loads(man.read_text())["pairs"]]
-    return sorted(d.glob("*.npz"))
 
 
 def main(argv=None) -> int:
@@ -45,7 +39,7 @@ def main(argv=None) -> int:
     evs = {}
     # set name = parent_name (val/indoor_lo -> val_indoor_lo), so train and val sets never collide
     jobs = [(f"{Path(d).resolve().parent.name}_{Path(d).name}", f) for d in args.data
-            for f in pair_files(Path(d))[:args.limit]]
+            for f in pair_paths(d, "*.npz")[:args.limit]]
     for set_name, f in tqdm(jobs, desc="cues", unit="pair"):
         out = Path(args.out) / set_name / (f.stem + ".npz")
         if out.exists():

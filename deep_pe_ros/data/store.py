@@ -66,15 +66,18 @@ def load_pair(path: PathLike) -> dict:
         }
 
 
-def iter_pairs(directory: PathLike) -> Iterator[dict]:
-    """Pairs of a generated directory in manifest order (or sorted ``pair_*.npz`` without a manifest)."""
+def pair_paths(directory: PathLike, pattern: str = "pair_*.npz") -> list:
+    """Pair files of a directory in manifest order (or sorted ``pattern`` matches without a manifest)."""
     directory = Path(directory)
     if not directory.is_dir():
         raise ValueError(f"not a directory: {directory}")
     manifest = directory / "manifest.json"
     if manifest.is_file():
-        names = [p["file"] for p in json.loads(manifest.read_text())["pairs"]]
-    else:
-        names = sorted(p.name for p in directory.glob("pair_*.npz"))
-    for name in names:
-        yield load_pair(directory / name)
+        return [directory / p["file"] for p in json.loads(manifest.read_text())["pairs"]]
+    return sorted(directory.glob(pattern))
+
+
+def iter_pairs(directory: PathLike) -> Iterator[dict]:
+    """Pairs of a generated directory in manifest order (or sorted ``pair_*.npz`` without a manifest)."""
+    for path in pair_paths(directory):
+        yield load_pair(path)
