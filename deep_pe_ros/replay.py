@@ -417,6 +417,21 @@ def _read_plan(bag: BagReader, source_topic: str, target_topic: Optional[str], g
     return refs, poses
 
 
+HOLD_ENV = "DEEP_PE_REPLAY_HOLD_AFTER_PAIRS"
+
+
+def _hold(done: int) -> None:
+    """Test hook: with DEEP_PE_REPLAY_HOLD_AFTER_PAIRS=N, wait after the N-th pair until interrupted,
+    so a test can interrupt a replay mid-run deterministically, however fast the pairs register.
+    """
+    import os
+
+    want = os.environ.get(HOLD_ENV, "")
+    if want.isdigit() and done == int(want):
+        while True:
+            time.sleep(0.05)
+
+
 def replay(bag: PathLike, out: PathLike, source_topic: str, target_topic: Optional[str] = None,
            target_mode: str = "previous", keyframe_every: int = 1, min_distance: Optional[float] = None,
            max_dt: Optional[float] = None, gt_topic: Optional[str] = None, gt_poses: Optional[PathLike] = None,
@@ -548,6 +563,7 @@ def replay(bag: PathLike, out: PathLike, source_topic: str, target_topic: Option
                         if echo:
                             bar.write(_echo(row))
                         next_pair += 1
+                        _hold(next_pair)
                         for k in (ks, kt):
                             need[k] -= 1
                             if need[k] <= 0:

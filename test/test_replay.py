@@ -8,6 +8,7 @@ uses the ``cc`` evaluator, whose confidence is the inlier-fraction proxy, hence 
 from __future__ import annotations
 
 import json
+import os
 import shutil
 import signal
 import subprocess
@@ -21,7 +22,16 @@ from deep_pe_ros import bags
 from deep_pe_ros.cli import main as cli_main
 from deep_pe_ros.config import preset
 from deep_pe_ros.geometry import rre_deg, rte_m
-from deep_pe_ros.replay import CSV_FIELDS, CloudRef, plan_single, plan_two_topic, read_pairs_csv, replay, write_demo_bag
+from deep_pe_ros.replay import (
+    CSV_FIELDS,
+    HOLD_ENV,
+    CloudRef,
+    plan_single,
+    plan_two_topic,
+    read_pairs_csv,
+    replay,
+    write_demo_bag,
+)
 
 SCANS = 5
 LAMBDA = 0.065
@@ -235,7 +245,10 @@ def test_interrupt_keeps_a_valid_partial_csv(mcap_bag, bag_dir):
     out = bag_dir / "replay_interrupted"
     cmd = [sys.executable, "-m", "deep_pe_ros.cli", "replay", mcap_bag["bag"], "--source-topic", "/points",
            "--target-topic", "/map_cloud", "--gt-topic", "/gt_pose", "--evaluator", "cc", "--out", str(out)]
-    proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    # The replay holds after its first pair until interrupted: the interrupt lands mid-run however fast
+    # the pairs register (the map target is described once, so a whole replay takes under a second).
+    env = {**os.environ, HOLD_ENV: "1"}
+    proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, env=env)
     csv_path = out / "pairs.csv"
     try:
         end = time.monotonic() + 120
