@@ -247,8 +247,12 @@ def test_interrupt_keeps_a_valid_partial_csv(mcap_bag, bag_dir):
            "--target-topic", "/map_cloud", "--gt-topic", "/gt_pose", "--evaluator", "cc", "--out", str(out)]
     # The replay holds after its first pair until interrupted: the interrupt lands mid-run however fast
     # the pairs register (the map target is described once, so a whole replay takes under a second).
+    # SIGINT back to its default in the child: a test run started in the background by a non-interactive
+    # shell inherits SIGINT *ignored*, and Python then never raises KeyboardInterrupt (a Ctrl-C at a
+    # terminal always arrives with the default disposition).
     env = {**os.environ, HOLD_ENV: "1"}
-    proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, env=env)
+    proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, env=env,
+                            preexec_fn=lambda: signal.signal(signal.SIGINT, signal.SIG_DFL))
     csv_path = out / "pairs.csv"
     try:
         end = time.monotonic() + 120
