@@ -687,6 +687,7 @@ def add_cli_replay(sub) -> None:
     p.add_argument("--voxel-size", type=float, help="voxel size in metres")
     p.add_argument("--lambda", dest="lam", type=float, help="failure threshold on the confidence")
     p.add_argument("--weights", help="Deep-PE weights file")
+    p.add_argument("--calibration", help="Deep-PE trust head: auto (default), none (raw network) or a .trust.json")
     p.add_argument("--device", choices=("auto", "cpu", "cuda"), help="torch device")
     p.add_argument("--limit", type=int, help="register at most N pairs")
     p.add_argument("--out", required=True, help="output directory")
@@ -731,7 +732,7 @@ def run_cli_replay(args) -> int:
     if args.target_mode and args.min_distance is not None:
         raise ValueError("target-mode: --min-distance picks the targets itself; give one or the other")
     cfg = preset(args.config, voxel_size=args.voxel_size, evaluator=args.evaluator, lambda_=args.lam,
-                 weights=args.weights, device=args.device)
+                 weights=args.weights, calibration=args.calibration, device=args.device)
     summary = replay(args.bag, args.out, args.source_topic, target_topic=args.target_topic, target_mode=mode,
                      keyframe_every=every, min_distance=args.min_distance, max_dt=args.max_dt, gt_topic=args.gt_topic,
                      gt_poses=args.gt_poses, gt_format=args.gt_format, gt_frame=args.gt_frame, config=cfg,

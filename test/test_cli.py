@@ -39,6 +39,22 @@ def test_register_json_real_pair(files):
     assert "total" in out["timings_ms"] and out["num_candidates"] == out["num_correspondences"] // 5
 
 
+def test_register_trust_head_and_raw_network(files, tmp_path):
+    """Default Deep-PE reports the calibrated confidence with the network's own output and the support;
+    ``--calibration none`` is the raw network; a bad head file is one line, exit 2."""
+    head = _run("register", files / "src.npy", files / "tgt.npz", "--gt", files / "T.txt", "--json")
+    raw = _run("register", files / "src.npy", files / "tgt.npz", "--gt", files / "T.txt", "--json",
+               "--calibration", "none")
+    assert head.returncode == 0 and raw.returncode == 0, head.stderr + raw.stderr
+    h, r = json.loads(head.stdout), json.loads(raw.stdout)
+    assert h["success"] and not h["failed"] and 0.5 <= h["confidence"] <= 1.0
+    assert 0.0 <= h["network_confidence"] <= 1.0 and h["support"] >= 1 and "evaluation.trust" in h["timings_ms"]
+    assert r["network_confidence"] == r["confidence"] and "support" not in r and r["success"]
+    (tmp_path / "bad.trust.json").write_text("{}")
+    bad = _run("register", files / "src.npy", files / "tgt.npz", "--calibration", tmp_path / "bad.trust.json")
+    assert bad.returncode == 2 and len(bad.stderr.strip().splitlines()) == 1 and "trust head" in bad.stderr
+
+
 def test_register_human_report_with_npy_gt(files):
     proc = _run("register", files / "src.npy", files / "tgt.npz", "--evaluator", "mae", "--gt", files / "T.npy")
     assert proc.returncode == 0, proc.stderr
