@@ -41,7 +41,8 @@ def test_register_json_real_pair(files):
 
 def test_register_trust_head_and_raw_network(files, tmp_path):
     """Default Deep-PE reports the calibrated confidence with the network's own output and the support;
-    ``--calibration none`` is the raw network; a bad head file is one line, exit 2."""
+    ``--calibration none`` is the raw network; a bad head file is one line, exit 2.
+    """
     head = _run("register", files / "src.npy", files / "tgt.npz", "--gt", files / "T.txt", "--json")
     raw = _run("register", files / "src.npy", files / "tgt.npz", "--gt", files / "T.txt", "--json",
                "--calibration", "none")
