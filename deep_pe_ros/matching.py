@@ -77,7 +77,6 @@ def match(source: Features, target: Features, max_correspondences: int = 2500, m
     fd = dist[:, 0].copy()
     ratio = dist[:, 0] / np.maximum(dist[:, 1], 1e-6) if idx.shape[1] > 1 else np.zeros(len(src), np.float32)
     two = selection.startswith("twoway")
-    back = None
     if mutual or two:
         back, bdist = _knn(target.fpfh, source.fpfh, 2 if two else 1)
     if mutual:
@@ -88,7 +87,7 @@ def match(source: Features, target: Features, max_correspondences: int = 2500, m
         t_all = np.arange(len(target), dtype=np.int64)
         s_back = back[:, 0]
         new = tgt[s_back] != t_all
-        b_ratio = bdist[:, 0] / np.maximum(bdist[:, 1], 1e-6) if back.shape[1] > 1 else np.ones(len(t_all))
+        b_ratio = bdist[:, 0] / np.maximum(bdist[:, 1], 1e-6)
         src = np.r_[src, s_back[new]]
         tgt = np.r_[tgt, t_all[new]]
         fd = np.r_[fd, bdist[new, 0]]

@@ -22,7 +22,6 @@ THRESHOLDS = {"indoor": SuccessThresholds(15.0, 0.30), "outdoor": SuccessThresho
 OBJECT_RRE_DEG = 15.0
 OBJECT_RTE_VOXELS = 6.0
 OBJECT_VOXEL = 0.002
-KINDS = ("indoor", "outdoor", "object")
 
 
 def thresholds_for(kind: str, voxel: Optional[float] = None) -> SuccessThresholds:
@@ -31,7 +30,7 @@ def thresholds_for(kind: str, voxel: Optional[float] = None) -> SuccessThreshold
         v = OBJECT_VOXEL if voxel is None or not np.isfinite(voxel) or voxel <= 0 else float(voxel)
         return SuccessThresholds(OBJECT_RRE_DEG, OBJECT_RTE_VOXELS * v)
     if kind not in THRESHOLDS:
-        raise ValueError(f"kind: unknown {kind!r} (use {', '.join(KINDS)})")
+        raise ValueError(f"kind: unknown {kind!r} (use {', '.join([*THRESHOLDS, 'object'])})")
     return THRESHOLDS[kind]
 
 

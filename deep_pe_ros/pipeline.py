@@ -103,6 +103,7 @@ def select(prep: Prepared, evaluator: Evaluator, config: Optional[Config] = None
                          num_correspondences=N, timings_ms=timings)
     if len(prep.candidates) == 0:
         fail_result.reason = f"too few correspondences ({N})"
+        fail_result.gate = True
         timings.setdefault("evaluation", 0.0)
         timings.setdefault("refine", 0.0)
         return fail_result
@@ -129,23 +130,25 @@ def select(prep: Prepared, evaluator: Evaluator, config: Optional[Config] = None
     reason = ""
     raw = float(scores.raw_confidence[pick]) if scores.raw_confidence is not None else None
     support = int(scores.support[pick]) if scores.support is not None else None
+    # The gates (tests other than confidence < λ) are judged whatever the confidence says, so that a
+    # caller varying λ (the benchmark's failure tables) knows which poses would fail at any λ.
+    gates = []
+    if scores.confidence is None and inliers < cfg.min_inliers:
+        gates.append(f"only {inliers} inliers (min_inliers {cfg.min_inliers})")
+    if violation is not None and cfg.max_violation > 0 and violation > cfg.max_violation:
+        gates.append(f"free-space violation {100 * violation:.1f} % above max_violation "
+                     f"{100 * cfg.max_violation:.1f} %")
     if scores.confidence is not None:
         conf = float(scores.confidence[pick])
-        failed = conf < cfg.lambda_
-        if failed:
+        if conf < cfg.lambda_:
             reason = f"confidence {conf:.3f} below lambda {cfg.lambda_:.3f}"
-    else:
-        failed = inliers < cfg.min_inliers
-        if failed:
-            reason = f"only {inliers} inliers (min_inliers {cfg.min_inliers})"
-    if not failed and violation is not None and cfg.max_violation > 0 and violation > cfg.max_violation:
-        failed = True
-        reason = f"free-space violation {100 * violation:.1f} % above max_violation {100 * cfg.max_violation:.1f} %"
+    reason = reason or (gates[0] if gates else "")
+    failed = bool(reason)
     return Result(transform=T, confidence=conf, failed=failed, evaluator=evaluator.name,
                   candidates=prep.candidates, cc=prep.cc, shortlist=sl, scores=scores.score,
                   confidences=scores.confidence, best=best, num_correspondences=N, timings_ms=timings,
                   reason=reason, inlier_fraction=inliers / max(N, 1), visibility=violation,
-                  raw_confidence=raw, support=support)
+                  raw_confidence=raw, support=support, gate=bool(gates))
 
 
 def chosen_violation(ctx: PairContext, cfg: Config, T: np.ndarray) -> Optional[float]:

@@ -48,18 +48,15 @@ def _power_iteration(M, n_pow: int):
     return x[..., 0]
 
 
-def _topk_key(sc2, cols, seed_cols, n: int, comp=None):
+def _topk_key(sc2, cols, seed_cols, n: int, comp):
     """int64 ranking key: the seed itself first, then compatible j by SC² count and lower index, then
     (only to fill a set of fewer than k1) incompatible j by lower index.
 
-    An exact integer key makes the k1 sets independent of how the counts were computed (dense GEMM or
-    gathered sparse sums) and of torch's unstable top-k tie order.
+    An exact integer key makes the k1 sets independent of torch's unstable top-k tie order.
     """
     import torch
 
-    key = sc2.round().long() * (n + 1) + (n - cols)
-    if comp is not None:
-        key = torch.where(comp, key, -1 - cols)
+    key = torch.where(comp, sc2.round().long() * (n + 1) + (n - cols), -1 - cols)
     return torch.where(cols == seed_cols[:, None], torch.full_like(key, torch.iinfo(torch.int64).max), key)
 
 

@@ -124,6 +124,7 @@ class Result:
     num_correspondences: int
     timings_ms: Dict[str, float] = field(default_factory=dict)
     reason: str = ""                      # why failed, when it did
+    gate: bool = False                    # a test other than confidence < λ failed the pose (at any λ)
     inlier_fraction: float = 0.0          # share of correspondences within τ under ``transform``
     visibility: Optional[float] = None    # free-space violation share of ``transform`` (with a sensor model)
     raw_confidence: Optional[float] = None   # Deep-PE's network output for the chosen pose (before calibration)

@@ -45,13 +45,13 @@ import numpy as np
 
 from .config import PRESETS, Config, preset
 from .geometry import rotation_about, rre_deg, rte_m
+from .metrics import thresholds_for
 from .structures import Cloud
 
 CACHE_VERSION = 1
 CKPT_FORMAT = "deep_pe_ros.deep_pe.ckpt"
 BETA_VOXELS = 4.0          # correct pose: d(x) < β = 4·voxel
 TAU_VOXELS = 2.0           # GT correspondence: within τ = 2·voxel of a target keypoint
-SUCCESS = {"indoor": (15.0, 0.30), "outdoor": (5.0, 0.60)}   # RRE deg, RTE m (benchmark success)
 NO_OVERLAP = 0.05          # pairs sharing less than this: hard negatives, no pose of them is "correct"
 WRONG_D_BETAS = 1e3        # d(x) given to every pose of such a pair (far beyond β: label 0)
 
@@ -397,8 +397,8 @@ def evaluate(model, pairs: Sequence[Path], device="cpu", chunk: int = 128, progr
         y = d < pd.beta
         best = int(np.argmax(p))
         hits += bool(y[best])
-        rre_max, rte_max = SUCCESS.get(pd.kind, SUCCESS["indoor"])
-        rr_hits += bool(rre_deg(R[best], pd.T[:3, :3]) < rre_max and rte_m(t[best], pd.T[:3, 3]) < rte_max)
+        th = thresholds_for(pd.kind if pd.kind in PRESETS else "indoor", pd.voxel)
+        rr_hits += bool(rre_deg(R[best], pd.T[:3, :3]) < th.rre_deg and rte_m(t[best], pd.T[:3, 3]) < th.rte_m)
         if cc is not None:
             cc_hits += bool(y[int(np.argmax(cc))])
         oracle += bool(y.any())

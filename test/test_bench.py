@@ -225,7 +225,7 @@ def test_object_success_uses_the_pair_voxel(monkeypatch, voxel, chosen_ok):
     ev = SimpleNamespace(score=lambda c, ctx: SimpleNamespace(score=np.array([1.0, 0.0])))   # prefers 1.5 cm
     monkeypatch.setattr(runner_mod, "get_evaluator", lambda name, cfg: ev)
     res = SimpleNamespace(transform=T_15mm, confidence=0.9, failed=True, best=0, shortlist=np.array([0, 1]),
-                          reason="free-space violation 7.0 % above max_violation 5.0 %", visibility=0.07,
+                          reason="free-space violation 7.0 % above max_violation 5.0 %", visibility=0.07, gate=True,
                           timings_ms={"evaluation": 1.0, "refine": 1.0})
     monkeypatch.setattr(runner_mod, "select", lambda *a: res)
     pair = {"kind": "object", "T": np.eye(4), "voxel": voxel, "overlap": 0.5, "name": "dragon", "sensor": {},

@@ -79,6 +79,22 @@ def test_max_violation_fails_a_violating_pose(pairs):
     assert res.failed and "free-space violation" in res.reason and res.visibility > 0.02
     off = gated.replace(max_violation=0.0)
     assert not select(prep, get_evaluator("cc", off), off).failed
+    assert res.gate and not select(prep, get_evaluator("cc", off), off).gate
+
+    # With a confidence below λ the reason is the confidence, but the gate is still judged: at a
+    # lower λ the same pose would fail by free space (what the benchmark's failure tables need).
+    from deep_pe_ros.evaluators import Evaluator
+    from deep_pe_ros.structures import Scores
+
+    class Unsure(Evaluator):
+        name, has_confidence = "unsure", True
+
+        def score(self, candidates, ctx):
+            return Scores(score=np.full(len(candidates), 0.1), confidence=np.full(len(candidates), 0.1))
+
+    low = select(prep, Unsure(gated), gated)
+    assert low.failed and low.reason.startswith("confidence") and low.gate
+    assert not select(prep, Unsure(off), off).gate
 
 
 def _cli(*args):

@@ -123,11 +123,7 @@ def _pair_record(pair: dict, set_name: str, opts: BenchOptions, evs: _Evaluators
             continue
         rre, rte = pose_errors(res.transform, T_gt)
         reason = str(res.reason or "")
-        # A gate: failed for another reason than the confidence (free-space violation, too few inliers or
-        # correspondences). The pipeline skips the violation check once the confidence failed at its λ,
-        # so it is judged here too: at a smaller λ that pose would still be flagged by the gate.
-        gate = bool(res.failed and not reason.startswith("confidence")) or bool(
-            res.visibility is not None and cfg.max_violation > 0 and res.visibility > cfg.max_violation)
+        gate = bool(getattr(res, "gate", False))   # free-space violation, too few inliers / correspondences
         m = {"success": bool(success(res.transform)), "rre_deg": float(rre), "rte_m": float(rte),
              "confidence": res.confidence, "failed": bool(res.failed), "reason": reason, "gate": gate,
              "evaluation_ms": res.timings_ms.get("evaluation", 0.0), "refine_ms": res.timings_ms.get("refine", 0.0),
