@@ -127,8 +127,8 @@ class FSTCD(Evaluator):
         for i in order:
             refined[i] = refine(refined[i], corr.P, corr.Q, cfg.refine_threshold, iters=1)
         X = torch.as_tensor(corr.P, dtype=torch.float32)                               # N×3
-        Yk = torch.as_tensor(ctx.target.xyz[corr.knn_idx[corr.src_idx]], dtype=torch.float32)  # N×K×3
-        fd = torch.as_tensor(corr.knn_dist[corr.src_idx], dtype=torch.float32)       # N×K
+        Yk = torch.as_tensor(ctx.target.xyz[corr.knn_idx], dtype=torch.float32)  # N×K×3
+        fd = torch.as_tensor(corr.knn_dist, dtype=torch.float32)       # N×K
         out = np.full(len(candidates), -1.0)
         chunk = 8
         with torch.no_grad():

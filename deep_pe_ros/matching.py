@@ -70,9 +70,20 @@ def match(source: Features, target: Features, max_correspondences: int = 2500, m
     """
     if selection not in SELECTIONS:
         raise ValueError(f"correspondence_selection: unknown {selection!r} (use {', '.join(SELECTIONS)})")
+    n_src = len(source)
+    if selection == "uniform" and not mutual:
+        # The seeded uniform subset does not depend on the matches, so draw it first and match only
+        # the rows that are kept (the same rows and matches as matching all, then sampling).
+        rows = np.arange(n_src, dtype=np.int64)
+        if n_src > max_correspondences:
+            rows = np.sort(np.random.default_rng(seed).choice(n_src, max_correspondences, replace=False))
+        idx, dist = _knn(source.fpfh[rows], target.fpfh, max(1, k_rel))
+        return Correspondences(src_idx=rows, tgt_idx=idx[:, 0].copy(), P=source.xyz[rows], Q=target.xyz[idx[:, 0]],
+                               fdist=dist[:, 0].copy(), knn_idx=idx if k_rel else None,
+                               knn_dist=dist if k_rel else None)
     k = max(2 if selection != "uniform" else 1, k_rel)
     idx, dist = _knn(source.fpfh, target.fpfh, k)
-    src = np.arange(len(source), dtype=np.int64)
+    src = np.arange(n_src, dtype=np.int64)
     tgt = idx[:, 0].copy()
     fd = dist[:, 0].copy()
     ratio = dist[:, 0] / np.maximum(dist[:, 1], 1e-6) if idx.shape[1] > 1 else np.zeros(len(src), np.float32)
@@ -100,4 +111,4 @@ def match(source: Features, target: Features, max_correspondences: int = 2500, m
                                      source.voxel_size)
         src, tgt, fd = src[keep], tgt[keep], fd[keep]
     return Correspondences(src_idx=src, tgt_idx=tgt, P=source.xyz[src], Q=target.xyz[tgt], fdist=fd,
-                           knn_idx=idx if k_rel else None, knn_dist=dist if k_rel else None)
+                           knn_idx=idx[src] if k_rel else None, knn_dist=dist[src] if k_rel else None)

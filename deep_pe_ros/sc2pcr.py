@@ -56,8 +56,28 @@ def _topk_key(sc2, cols, seed_cols, n: int, comp):
     """
     import torch
 
-    key = torch.where(comp, sc2.round().long() * (n + 1) + (n - cols), -1 - cols)
+    key = torch.where(comp, sc2.long() * (n + 1) + (n - cols), -1 - cols)
     return torch.where(cols == seed_cols[:, None], torch.full_like(key, torch.iinfo(torch.int64).max), key)
+
+
+def _count_product(A, B):
+    """Exact A @ B of 0/1 int8 matrices as int32 counts.
+
+    An int8 GEMM with int32 sums is exact and runs on AMX / VNNI units (about 10x a float32 GEMM on
+    this Xeon) and GPU tensor cores; where torch has no int8 GEMM for the shapes, float32 (exact below
+    2^24) does the same job.
+    """
+    import torch
+
+    m, k = A.shape
+    n = B.shape[1]
+    pk, pn, pm = (-k) % 8, (-n) % 8, max(0, 17 - m)     # _int_mm wants k, n multiples of 8 and m > 16
+    try:
+        Ap = torch.nn.functional.pad(A, (0, pk, 0, pm)) if (pk or pm) else A
+        Bp = torch.nn.functional.pad(B, (0, pn, 0, pk)) if (pk or pn) else B
+        return torch._int_mm(Ap, Bp)[:m, :n]
+    except (RuntimeError, AttributeError):
+        return (A.float() @ B.float()).round_().int()
 
 
 def _consensus_sets(C, sd, d_thr: float, k1: int, chunk: int = 256):
@@ -66,17 +86,17 @@ def _consensus_sets(C, sd, d_thr: float, k1: int, chunk: int = 256):
 
     One S×N GEMM of the tight relation, in chunks of seeds so the S×N count matrix never exists whole.
     (A gathered sparse sum over each seed's compatible set was measured 5-10x slower on the CPU than
-    this GEMM, which is 41 ms at N = 2500 and 190 ms at N = 5000 on two cores.)
+    a float32 GEMM; the int8 GEMM of ``_count_product`` is faster again.)
     """
     import torch
 
     N = C.shape[0]
-    Ht = (C < 0.5 * d_thr).float()
+    Ht = (C < 0.5 * d_thr).to(torch.int8)
     cols = torch.arange(N, device=C.device)[None, :]
     out = torch.empty((len(sd), k1), dtype=torch.long, device=C.device)
     for s0 in range(0, len(sd), chunk):
         seeds = sd[s0:s0 + chunk]
-        sc2 = Ht[seeds] @ Ht
+        sc2 = _count_product(Ht[seeds], Ht)
         key = _topk_key(sc2, cols.expand_as(sc2), seeds, N, C[seeds] < d_thr)
         out[s0:s0 + chunk] = torch.topk(key, k1, dim=1, sorted=True).indices
     return out

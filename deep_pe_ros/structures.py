@@ -51,8 +51,8 @@ class Correspondences:
     P: np.ndarray         # (N, 3) float32 source points
     Q: np.ndarray         # (N, 3) float32 target points
     fdist: np.ndarray     # (N,) float32 feature distance
-    knn_idx: Optional[np.ndarray] = None   # (M_src, K_rel) feature-space neighbours (FS-TCD)
-    knn_dist: Optional[np.ndarray] = None  # (M_src, K_rel)
+    knn_idx: Optional[np.ndarray] = None   # (N, K_rel) feature-space neighbours of each row's source (FS-TCD)
+    knn_dist: Optional[np.ndarray] = None  # (N, K_rel)
 
     def __len__(self) -> int:
         return int(self.P.shape[0])

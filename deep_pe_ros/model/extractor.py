@@ -83,17 +83,28 @@ def farthest_point_sample(xyz: np.ndarray, n: int, min_dist: float = 0.0) -> np.
     return out
 
 
-def _fpfh(points: np.ndarray, normal_radius: float, fpfh_radius: float, viewpoint, max_nn: int = 100):
-    """Oriented normals and unit-norm FPFH of every point (Open3D)."""
+def _fpfh(points: np.ndarray, normal_radius: float, fpfh_radius: float, viewpoint, max_nn: int = 100,
+          rows: Optional[np.ndarray] = None):
+    """Oriented normals of every point and unit-norm FPFH of ``rows`` (all when None), by Open3D.
+
+    Describing only the rows that are kept skips Open3D's final weighting for the others (its SPFH
+    pass still covers their neighbourhoods); the rows get exactly the descriptors a full pass gives.
+    """
     import open3d as o3d
 
     pc = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(points.astype(np.float64)))
     pc.estimate_normals(o3d.geometry.KDTreeSearchParamHybrid(radius=normal_radius, max_nn=30))
     if viewpoint is not None:
         pc.orient_normals_towards_camera_location(np.asarray(viewpoint, dtype=np.float64))
-    f = o3d.pipelines.registration.compute_fpfh_feature(
-        pc, o3d.geometry.KDTreeSearchParamHybrid(radius=fpfh_radius, max_nn=max_nn))
-    desc = np.asarray(f.data, dtype=np.float32).T.copy()
+    search = o3d.geometry.KDTreeSearchParamHybrid(radius=fpfh_radius, max_nn=max_nn)
+    reg = o3d.pipelines.registration
+    if rows is None:
+        desc = np.asarray(reg.compute_fpfh_feature(pc, search).data, dtype=np.float32).T.copy()
+    else:       # Open3D returns the rows in ascending index order, whatever order they are asked in
+        rows = np.asarray(rows, np.int64)
+        asc = np.unique(rows)
+        desc = np.asarray(reg.compute_fpfh_feature(pc, search, asc.tolist()).data, dtype=np.float32).T
+        desc = desc[np.searchsorted(asc, rows)].copy()
     desc /= np.linalg.norm(desc, axis=1, keepdims=True) + 1e-6
     return np.asarray(pc.normals, dtype=np.float32), np.nan_to_num(desc)
 
@@ -131,13 +142,14 @@ class FPFHExtractor:
         fine = farthest_point_sample(xyz, self.fine_points, self.fine_spacing_factor * voxel)
         cv = self.coarse_voxel_factor * voxel
         cxyz = _voxel_down(xyz, cv) if len(xyz) else xyz
-        if len(cxyz) >= 3:
-            cnorm, cdesc = _fpfh(cxyz, 2.0 * cv, self.coarse_fpfh_factor * voxel, viewpoint)
-        else:   # too few points for normals: keep shapes valid, the network sees empty geometry
-            cnorm = np.zeros_like(cxyz)
-            cdesc = np.zeros((len(cxyz), 33), np.float32)
         sel = farthest_point_sample(cxyz, self.coarse_points)
-        cxyz, cnorm, cdesc = cxyz[sel], cnorm[sel], cdesc[sel]
+        if len(cxyz) >= 3:      # FPFH only for the coarse points that are kept
+            cnorm, cdesc = _fpfh(cxyz, 2.0 * cv, self.coarse_fpfh_factor * voxel, viewpoint, rows=sel)
+            cnorm = cnorm[sel]
+        else:   # too few points for normals: keep shapes valid, the network sees empty geometry
+            cnorm = np.zeros((len(sel), 3), np.float32)
+            cdesc = np.zeros((len(sel), 33), np.float32)
+        cxyz = cxyz[sel]
         if self.kind == "fpfh_ms":
             from scipy.spatial import cKDTree
 

@@ -1,0 +1,70 @@
+"""The speed-ups that must not change a single result: matching only the sampled source rows, the int8
+second-order product of SC2-PCR, and Open3D FPFH for the kept coarse rows only.
+"""
+
+import numpy as np
+import pytest
+
+from deep_pe_ros import matching, sc2pcr
+from deep_pe_ros.model.extractor import _fpfh
+from deep_pe_ros.structures import Features
+
+
+def _features(n, seed):
+    rng = np.random.default_rng(seed)
+    desc = np.abs(rng.normal(size=(n, 33))).astype(np.float32)
+    desc /= np.linalg.norm(desc, axis=1, keepdims=True)
+    xyz = rng.uniform(-1, 1, (n, 3)).astype(np.float32)
+    return Features(xyz, np.zeros_like(xyz), desc, 0.05)
+
+
+@pytest.mark.parametrize("k_rel", [0, 5])
+def test_uniform_matching_of_sampled_rows_equals_match_all_then_sample(k_rel):
+    fs, ft = _features(900, 0), _features(700, 1)
+    corr = matching.match(fs, ft, max_correspondences=300, k_rel=k_rel, seed=7)
+    # The former order of work: every source row matched, then a seeded uniform subset kept.
+    idx, dist = matching._knn(fs.fpfh, ft.fpfh, max(1, k_rel))
+    keep = np.sort(np.random.default_rng(7).choice(900, 300, replace=False))
+    np.testing.assert_array_equal(corr.src_idx, keep)
+    np.testing.assert_array_equal(corr.tgt_idx, idx[keep, 0])
+    np.testing.assert_array_equal(corr.fdist, dist[keep, 0])
+    np.testing.assert_array_equal(corr.Q, ft.xyz[idx[keep, 0]])
+    if k_rel:
+        np.testing.assert_array_equal(corr.knn_idx, idx[keep])      # aligned with the rows
+    else:
+        assert corr.knn_idx is None
+    small = matching.match(fs, ft, max_correspondences=5000, seed=7)     # below the budget: every row
+    np.testing.assert_array_equal(small.src_idx, np.arange(900))
+
+
+def test_evidence_selections_align_the_feature_neighbours_with_rows():
+    fs, ft = _features(500, 2), _features(400, 3)
+    corr = matching.match(fs, ft, max_correspondences=200, k_rel=4, selection="ratio")
+    idx, _ = matching._knn(fs.fpfh, ft.fpfh, 4)
+    np.testing.assert_array_equal(corr.knn_idx, idx[corr.src_idx])
+    np.testing.assert_array_equal(corr.tgt_idx, idx[corr.src_idx, 0])
+
+
+@pytest.mark.parametrize("m,k,n", [(256, 2500, 2500), (5, 13, 7), (40, 1001, 999)])
+def test_int8_count_product_is_exact(m, k, n):
+    import torch
+
+    rng = np.random.default_rng(m + k)
+    A = torch.as_tensor(rng.random((m, k)) < 0.3).to(torch.int8)
+    B = torch.as_tensor(rng.random((k, n)) < 0.3).to(torch.int8)
+    got = sc2pcr._count_product(A, B)
+    assert got.dtype == torch.int32 and tuple(got.shape) == (m, n)
+    want = A.double() @ B.double()
+    assert torch.equal(got.double(), want)
+
+
+def test_coarse_fpfh_of_kept_rows_equals_the_full_pass_in_their_order():
+    rng = np.random.default_rng(4)
+    pts = rng.uniform(0, 1, (1500, 3))
+    pts[:700, 2] = 0.0                                   # a floor and a wall give the normals structure
+    pts[700:1200, 0] = 0.0
+    rows = rng.choice(1500, 90, replace=False)          # unsorted, like farthest-point samples
+    n_all, d_all = _fpfh(pts, 0.1, 0.25, (0.5, 0.5, 2.0))
+    n_rows, d_rows = _fpfh(pts, 0.1, 0.25, (0.5, 0.5, 2.0), rows=rows)
+    np.testing.assert_array_equal(n_rows, n_all)
+    np.testing.assert_allclose(d_rows, d_all[rows], atol=1e-6)
