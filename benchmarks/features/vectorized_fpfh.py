@@ -3,8 +3,9 @@
 One hybrid search (the ``max_nn`` nearest within the FPFH radius, as Open3D's hybrid search returns them)
 serves normals (its prefix within the normal radius), SPFH and FPFH; SPFH is computed for every point
 and the final weighting only for the rows asked for. The formulas follow Open3D's, and the result equals
-Open3D's to ~1e-13 except where rounding puts an angle of exactly ±π in the other end bin. Measured on this 2-core CPU it is not faster than Open3D's C++/OpenMP code, so the
-pipeline keeps Open3D; this script reproduces the comparison:
+Open3D's to ~1e-13 except where rounding puts an angle of exactly ±π in the other end bin. Measured on
+this 2-core CPU it is not faster than Open3D's C++/OpenMP code, so the pipeline keeps Open3D; this
+script reproduces the comparison:
 
     .venv/bin/python benchmarks/features/vectorized_fpfh.py PAIR.npz [VOXEL]
 """
