@@ -1,61 +1,216 @@
-"""Per-stage timings quoted in the README, measured through `deep-pe register --json` (startup excluded).
+"""Every figure of the README's speed section, in one run: our stages against the peers on the same pairs.
 
-Run from the repo root: `.venv/bin/python benchmarks/speed.py [REAL_PAIR.npz] [INDOOR_TEST_PAIR.npz]`.
-Each configuration runs REPEATS times in a fresh process; the median of each stage is printed.
+    .venv/bin/python benchmarks/speed.py [--pairs 20] [--node] [--write benchmarks/speed/README.md]
+                                         [--update-readme]
+
+1. The real 3DMatch pair (``../shared/data/real/3dmatch_demo.npz``): each stage of the default Deep-PE
+   pipeline and of CC, in one process after the warm-up (median of ``--repeats``), beside Open3D FPFH +
+   RANSAC (the tutorial's settings, its FPFH timed with it) and KISS-Matcher from the raw clouds.
+2. The first ``--pairs`` pairs of the generated ``indoor_lo`` test set: median total per pair of the
+   same three, and how many each registers.
+3. SC2-PCR time against the correspondence budget N (2500, 5000, 8000) on the real pair at 2.5 cm.
+4. With ``--node``: the node's latency on the real pair (``deep_pe_ros.ros.soak --latency``): the second
+   and later pairs reuse the unchanged target's features.
+
+``--update-readme`` replaces the README block between ``<!-- speed:begin -->`` and ``<!-- speed:end -->``.
 """
 
-import json
+from __future__ import annotations
+
+import argparse
 import os
 import platform
+import re
 import subprocess
 import sys
-import tempfile
+import time
+import warnings
 from pathlib import Path
 
 import numpy as np
 
-REPEATS = 3
 REPO = Path(__file__).resolve().parents[1]
-real = Path(sys.argv[1] if len(sys.argv) > 1 else REPO.parent / "shared/data/real/3dmatch_demo.npz")
-test = Path(sys.argv[2] if len(sys.argv) > 2 else REPO / "datasets/test/indoor_lo/pair_00000.npz")
-tmp = Path(tempfile.mkdtemp())
+REAL = REPO.parent / "shared/data/real/3dmatch_demo.npz"
+STAGES = ("features", "matching", "sc2pcr", "evaluation", "refine", "total")
 
 
-def split(npz, name):
-    z = np.load(npz)
-    np.save(tmp / f"{name}_src.npy", z["src"])
-    np.save(tmp / f"{name}_tgt.npy", z["tgt"])
-    np.savetxt(tmp / f"{name}_T.txt", z["T"])
-    return tmp / f"{name}_src.npy", tmp / f"{name}_tgt.npy", tmp / f"{name}_T.txt"
+def _machine() -> str:
+    cpu = platform.processor() or platform.machine()
+    try:
+        for line in Path("/proc/cpuinfo").read_text().splitlines():
+            if line.startswith("model name"):
+                cpu = line.split(":", 1)[1].strip()
+                break
+    except OSError:
+        pass
+    import torch
+
+    return f"{cpu}, {os.cpu_count()} cores, torch {torch.__version__} ({torch.get_num_threads()} threads)"
 
 
-def run(label, src, tgt, gt, *args):
-    rows = []
-    for _ in range(REPEATS):
-        out = subprocess.run([str(REPO / ".venv/bin/deep-pe"), "register", str(src), str(tgt), "--gt", str(gt),
-                              "--json", *args], capture_output=True, text=True, check=True).stdout
-        rows.append(json.loads(out))
-    keys = rows[0]["timings_ms"].keys()
-    med = {k: float(np.median([r["timings_ms"][k] for r in rows])) for k in keys}
-    r = rows[0]
-    print(f"| {label} | {r['num_correspondences']} | {r['num_candidates']} | "
-          + " | ".join(f"{med.get(k, float('nan')):.0f}" for k in ("features", "matching", "sc2pcr", "evaluation",
-                                                                      "evaluation.score", "total"))
-          + f" | {r['rre_deg']:.2f} / {100 * r['rte_m']:.1f} |")
+def _open3d_ransac(src, tgt, voxel):
+    """Open3D's registration tutorial end to end: down-sample, normals, FPFH, RANSAC (as bench's peer)."""
+    from deep_pe_ros import features as feat
+    from deep_pe_ros.bench.peers import RansacPeer
+
+    t0 = time.perf_counter()
+    fs = feat.compute(src, voxel, 2 * voxel, 5 * voxel)
+    ft = feat.compute(tgt, voxel, 2 * voxel, 5 * voxel)
+    t1 = time.perf_counter()
+    T = RansacPeer().run(src, tgt, fs, ft, voxel, 2 * voxel)
+    return T, (t1 - t0) * 1e3, (time.perf_counter() - t1) * 1e3
 
 
-print(f"machine: {platform.processor() or platform.machine()}, {os.cpu_count()} cores; load average "
-      f"{os.getloadavg()[0]:.2f}; median of {REPEATS} runs, ms")
-print("| run | corr | cand | features | matching | sc2pcr | evaluation | eval: score | total | RRE° / RTE cm |")
-print("|---|---|---|---|---|---|---|---|---|---|")
-if real.exists():
-    s, t, g = split(real, "real")
-    run("real pair, cc, defaults", s, t, g, "--evaluator", "cc")
-    run("real pair, deep_pe, defaults", s, t, g)
+def _kiss(src, tgt, voxel):
+    from deep_pe_ros.bench.peers import KissMatcherPeer
+
+    t0 = time.perf_counter()
+    T = KissMatcherPeer().run(src, tgt, None, None, voxel, 2 * voxel)
+    return T, (time.perf_counter() - t0) * 1e3
+
+
+def real_pair(repeats: int) -> list:
+    from deep_pe_ros.config import preset
+    from deep_pe_ros.metrics import is_success
+    from deep_pe_ros.pipeline import Pipeline
+
+    z = np.load(REAL)
+    src, tgt, T_gt = z["src"], z["tgt"], z["T"]
+    out = [f"Real 3DMatch pair ({len(src)} / {len(tgt)} points, voxel 5 cm), one process after warm-up, "
+           f"median of {repeats}, ms:", "",
+           "| run | " + " | ".join(STAGES) + " | correct |", "|---|" + "---|" * (len(STAGES) + 1)]
+    for ev in ("deep_pe", "cc"):
+        pl = Pipeline(preset("indoor", evaluator=ev))
+        runs = []
+        for _ in range(repeats):
+            pl._target = None                      # one-shot pairs: nothing reused
+            runs.append(pl.register(src, tgt))
+        med = {k: float(np.median([r.timings_ms.get(k, 0.0) for r in runs])) for k in STAGES}
+        out.append(f"| pipeline, {ev} | " + " | ".join(f"{med[k]:.0f}" for k in STAGES)
+                   + f" | {bool(is_success(runs[0].transform, T_gt))} |")
+    rs = [_open3d_ransac(src, tgt, 0.05) for _ in range(repeats)]
+    f, r = float(np.median([x[1] for x in rs])), float(np.median([x[2] for x in rs]))
+    out.append(f"| Open3D FPFH + RANSAC | {f:.0f} (its FPFH) | | {r:.0f} (RANSAC) | | | {f + r:.0f} | "
+               f"{bool(is_success(rs[0][0], T_gt))} |")
+    try:
+        ks = [_kiss(src, tgt, 0.05) for _ in range(repeats)]
+        out.append(f"| KISS-Matcher | | | | | | {np.median([x[1] for x in ks]):.0f} | "
+                   f"{bool(is_success(ks[0][0], T_gt))} |")
+    except Exception as exc:  # noqa: BLE001 - a missing peer is reported, not fatal
+        out.append(f"| KISS-Matcher | unavailable: {type(exc).__name__} | | | | | | |")
+    return out
+
+
+def generated(n_pairs: int) -> list:
+    from tqdm import tqdm
+
+    from deep_pe_ros.config import preset
+    from deep_pe_ros.data import load_pair
+    from deep_pe_ros.data.store import pair_paths
+    from deep_pe_ros.metrics import is_success
+    from deep_pe_ros.pipeline import Pipeline
+
+    d = REPO / "datasets/test/indoor_lo"
+    files = pair_paths(str(d), "*.npz")[:n_pairs] if d.is_dir() else []
+    if not files:
+        return [f"(no generated pairs at {d}: generate them with the commands in benchmarks/run.sh)"]
+    pl = Pipeline(preset("indoor"))
+    t = {"pipeline": [], "ransac": [], "kiss": []}
+    ok = {k: 0 for k in t}
+    stages = []
+    for f in tqdm(files, desc="indoor_lo", leave=False):
+        p = load_pair(f)
+        pl._target = None
+        res = pl.register(p["src"], p["tgt"])
+        stages.append(res.timings_ms)
+        t["pipeline"].append(res.timings_ms["total"])
+        ok["pipeline"] += bool(is_success(res.transform, p["T"]))
+        T, fm, rm = _open3d_ransac(p["src"], p["tgt"], 0.05)
+        t["ransac"].append(fm + rm)
+        ok["ransac"] += bool(is_success(T, p["T"]))
+        try:
+            T, km = _kiss(p["src"], p["tgt"], 0.05)
+            t["kiss"].append(km)
+            ok["kiss"] += bool(is_success(T, p["T"]))
+        except Exception:  # noqa: BLE001
+            pass
+    med = {k: float(np.median(v)) if v else float("nan") for k, v in t.items()}
+    st = {k: float(np.median([s.get(k, 0.0) for s in stages])) for k in STAGES}
+    n = len(files)
+    return [f"Generated `indoor_lo`, first {n} test pairs, median per pair, ms:", "",
+            "| method | median total | registered | stages (median) |", "|---|---|---|---|",
+            f"| Deep-PE pipeline | {med['pipeline']:.0f} | {ok['pipeline']}/{n} | "
+            + ", ".join(f"{k} {st[k]:.0f}" for k in STAGES[:-1]) + " |",
+            f"| Open3D FPFH + RANSAC | {med['ransac']:.0f} | {ok['ransac']}/{n} | |",
+            f"| KISS-Matcher | {med['kiss']:.0f} | {ok['kiss']}/{n} | |", "",
+            f"Pipeline / RANSAC: {med['pipeline'] / med['ransac']:.2f}; pipeline / KISS-Matcher: "
+            f"{med['pipeline'] / med['kiss']:.2f}."]
+
+
+def budgets(repeats: int) -> list:
+    from deep_pe_ros import sc2pcr
+    from deep_pe_ros.config import preset
+    from deep_pe_ros.pipeline import prepare
+
+    z = np.load(REAL)
+    out = ["SC2-PCR against the correspondence budget N (real pair at 2.5 cm, CC), median of "
+           f"{repeats}, ms:", "", "| N | candidates | SC2-PCR |", "|---|---|---|"]
     for n in (2500, 5000, 8000):
-        run(f"real pair, cc, voxel 2.5 cm, N={n}", s, t, g, "--evaluator", "cc", "--voxel-size", "0.025",
-            "--max-correspondences", str(n))
-if test.exists():
-    s, t, g = split(test, "test")
-    run(f"{test.parent.name}/{test.stem}, deep_pe, N≤5000", s, t, g, "--max-correspondences", "5000")
-print(f"load average after: {os.getloadavg()[0]:.2f}")
+        cfg = preset("indoor", evaluator="cc", voxel_size=0.025, max_correspondences=n)
+        corr = prepare(z["src"], z["tgt"], cfg).ctx.corr
+        ts = []
+        for _ in range(repeats):
+            t0 = time.perf_counter()
+            c = sc2pcr.generate(corr.P, corr.Q, cfg.d_thr, cfg.nms_radius, cfg.seed_ratio, cfg.k1, cfg.k2,
+                                cfg.n_pow, device=cfg.device)
+            ts.append((time.perf_counter() - t0) * 1e3)
+        out.append(f"| {len(corr)} | {len(c)} | {np.median(ts):.0f} |")
+    return out
+
+
+def node_latency() -> list:
+    cmd = [sys.executable, "-m", "deep_pe_ros.ros.soak", "--latency", "--isolate", "--no-progress",
+           "--params-file", str(REPO / "launch_configs/indoor.yaml"), "--params", "evaluator:=deep_pe"]
+    run = subprocess.run(cmd, capture_output=True, text=True, cwd=REPO)
+    keep = [ln for ln in run.stdout.splitlines() if re.match(r"\s*(latency|stages|warm-up|accuracy|pairs)", ln)]
+    return ["Node latency (`" + " ".join(["python"] + cmd[1:]) + "`):", "", "```", *keep, "```"]
+
+
+def main(argv=None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--pairs", type=int, default=20, help="generated indoor_lo pairs (default %(default)d)")
+    ap.add_argument("--repeats", type=int, default=5)
+    ap.add_argument("--node", action="store_true", help="also measure the node's latency (about a minute)")
+    ap.add_argument("--write", type=Path, help="also write the report to this markdown file")
+    ap.add_argument("--update-readme", action="store_true")
+    args = ap.parse_args(argv)
+    warnings.simplefilter("ignore")
+    if not REAL.exists():
+        print(f"speed: the real pair is missing ({REAL})", file=sys.stderr)
+        return 2
+    t0 = time.time()
+    lines = [f"Machine: {_machine()}; load average {os.getloadavg()[0]:.2f} at the start.", ""]
+    for part in (real_pair(args.repeats), generated(args.pairs), budgets(3)):
+        lines += part + [""]
+    if args.node:
+        lines += node_latency() + [""]
+    lines.append(f"Load average {os.getloadavg()[0]:.2f} at the end; {time.time() - t0:.0f} s in all "
+                 f"(`python benchmarks/speed.py{' --node' if args.node else ''} --pairs {args.pairs}`).")
+    text = "\n".join(lines)
+    print(text)
+    if args.write:
+        args.write.parent.mkdir(parents=True, exist_ok=True)
+        args.write.write_text(text + "\n")
+    if args.update_readme:
+        readme = REPO / "README.md"
+        s = readme.read_text()
+        a, b = "<!-- speed:begin -->", "<!-- speed:end -->"
+        if a not in s or b not in s:
+            print("speed: README has no speed markers", file=sys.stderr)
+            return 2
+        readme.write_text(s[:s.index(a) + len(a)] + "\n" + text + "\n" + s[s.index(b):])
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

@@ -78,6 +78,7 @@ def main(argv=None) -> int:
     ap.add_argument("--n", default="2500,5000", help="comma-separated correspondence budgets")
     ap.add_argument("--limit", type=int)
     ap.add_argument("--fpfh-radius-factor", type=float, help="FPFH radius in voxels (default: the preset's)")
+    ap.add_argument("--max-keypoints", type=int, help="keypoint cap per cloud (default: the preset's; 0 = all)")
     ap.add_argument("--selection", default="uniform", choices=matching.SELECTIONS,
                     help="which correspondences are kept above N (see matching.match)")
     args = ap.parse_args(argv)
@@ -95,6 +96,8 @@ def main(argv=None) -> int:
             base = preset(kind, voxel_size=voxel)
             if args.fpfh_radius_factor:
                 base = base.replace(fpfh_radius_factor=args.fpfh_radius_factor)
+            if args.max_keypoints is not None:
+                base = base.replace(max_keypoints=args.max_keypoints)
             fs = feat.from_config(p["src"], base, None, "source")
             ft = feat.from_config(p["tgt"], base, None, "target")
             b = overlap_bin(p["overlap"])
@@ -117,7 +120,7 @@ def main(argv=None) -> int:
                                     + [(t1 - t0) * 1e3, (t2 - t1) * 1e3])
         for (b, n), v in sorted(rows.items()):
             a = np.asarray(v)
-            variant = f"{n} {args.selection} r{base.fpfh_radius_factor:g}"
+            variant = f"{n} {args.selection} r{base.fpfh_radius_factor:g} kp{base.max_keypoints or 'all'}"
             print(f"| {Path(d).parent.name}/{Path(d).name} | {b} | {len(a)} | {variant} | {100 * a[:, 0].mean():.1f} | "
                   + " | ".join(f"{100 * a[:, 1 + i].mean():.1f}" for i in range(len(SCORES)))
                   + f" | {np.median(a[:, -2]):.0f} | {np.median(a[:, -1]):.0f} |")
