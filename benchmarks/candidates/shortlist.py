@@ -20,6 +20,7 @@ import argparse
 import time
 import warnings
 from collections import defaultdict
+from fnmatch import fnmatch
 from pathlib import Path
 
 import numpy as np
@@ -77,6 +78,7 @@ def main(argv=None) -> int:
     ap.add_argument("data", nargs="+")
     ap.add_argument("--n", default="2500,5000", help="comma-separated correspondence budgets")
     ap.add_argument("--limit", type=int)
+    ap.add_argument("--pairs", default="*.npz", help="comma-separated file patterns (default %(default)s)")
     ap.add_argument("--fpfh-radius-factor", type=float, help="FPFH radius in voxels (default: the preset's)")
     ap.add_argument("--max-keypoints", type=int, help="keypoint cap per cloud (default: the preset's; 0 = all)")
     ap.add_argument("--selection", default="uniform", choices=matching.SELECTIONS,
@@ -89,7 +91,9 @@ def main(argv=None) -> int:
     print("|---|---|---|---|---|" + "---|" * len(SCORES) + "---|---|")
     for d in args.data:
         rows = defaultdict(list)
-        for f in tqdm(pair_paths(d, "*.npz")[:args.limit], desc=Path(d).name, leave=False):
+        pats = args.pairs.split(",")
+        files = [f for f in pair_paths(d, "*.npz") if any(fnmatch(f.name, p) for p in pats)][:args.limit]
+        for f in tqdm(files, desc=Path(d).name, leave=False):
             p = load_pair(f)
             kind = p["kind"] or "indoor"
             voxel = float(p["voxel"]) if np.isfinite(p["voxel"]) else None
