@@ -45,6 +45,7 @@ _PLUGINS = {
     "train": ("deep_pe_ros.train", "train the Deep-PE evaluator"),
     "replay": ("deep_pe_ros.replay", "replay a rosbag2 bag through the registration"),
     "make-bag": ("deep_pe_ros.replay", "write a demo rosbag2 bag from the synthetic worlds"),
+    "loop-closure": ("deep_pe_ros.loop_closure.experiment", "SLAM loop-closure experiment on rosbag2 loop sequences"),
 }
 
 

@@ -756,10 +756,17 @@ def add_cli_make_bag(sub) -> None:
     p.add_argument("--rate", type=float, default=2.0, help="scan rate in Hz: stamps are 1/rate apart (default 2)")
     p.add_argument("--map", action="store_true", help="also write a latched fused map on /map_cloud")
     p.add_argument("--topic", default="/points", help="cloud topic (default /points)")
+    p.add_argument("--loop", action="store_true", help="a sequence that closes loops, with look-alike places "
+                   "(outdoor: a street and back; indoor: rooms and back; --scans is ignored): deep-pe loop-closure")
+    p.add_argument("--loop-scale", type=float, default=1.0, help="with --loop: length factor (default 1)")
     p.set_defaults(func=run_cli_make_bag)
 
 
 def run_cli_make_bag(args) -> int:
+    if args.loop:
+        from .loop_closure.worlds import run_cli_make_loop_bag
+
+        return run_cli_make_loop_bag(args)
     info = write_demo_bag(args.out, args.storage, args.kind, args.scans, args.seed, args.rate, args.map, args.topic)
     extra = f", latched map on {info['map_topic']} [world]" if info["map_topic"] else ""
     print(f"wrote {info['bag']} ({info['storage']}, {info['bytes'] / 1e6:.2f} MB): {info['scans']} clouds on "
