@@ -34,6 +34,8 @@ from ..metrics import pose_errors, thresholds_for
 
 PathLike = Union[str, Path]
 TRUE_OVERLAP = 0.3
+CAUCHY_K = 3.0          # Cauchy kernel width in whitened units (about the 95 % chi2 radius of 6 dof)
+CHI2_6_99 = 16.81       # a robust back end "kept" a loop whose whitened squared residual stays below this
 POLICIES = ("odometry", "accept_all", "icp_gate", "inlier_gate", "deep_pe", "deep_pe_fs", "deep_pe_guess",
             "robust_cauchy", "gnc", "oracle")
 POLICY_TEXT = {
@@ -85,7 +87,7 @@ class Settings:
     @staticmethod
     def for_kind(kind: str, **over) -> "Settings":
         if kind == "indoor":
-            s = Settings(kind="indoor", keyframe_every=25, submap=25, radius=2.5, min_gap=6, alias_radius=0.75,
+            s = Settings(kind="indoor", keyframe_every=25, submap=25, radius=2.5, min_gap=6, alias_radius=1.0,
                          agree_deg=20.0, agree_m=2.5, icp_fitness=0.3, icp_rmse=0.05, min_inliers=30,
                          odom_sigma=(1.0, 0.03), loop_sigma=(1.0, 0.05), kiss_max_range=4.5, kiss_min_range=0.3,
                          kiss_voxel=0.1, kiss_initial_threshold=0.15, kiss_min_motion=0.01, alias_noise=(2.0, 0.1))
@@ -398,7 +400,8 @@ def optimize(kfs: List[Keyframe], loops: List[Tuple[int, int, np.ndarray]], s: S
     """GTSAM pose graph: odometry chain + loops (source, target, T source→target); returns (poses, loop weights).
 
     ``robust``: "" (Gaussian loops), "cauchy" (Cauchy kernel on loops) or "gnc" (GNC with TLS; odometry
-    known inliers). A loop's weight is 1 / 0 for Gaussian / rejected, the kernel's weight otherwise.
+    known inliers). A loop's weight is 1 for Gaussian loops; GNC's own weight; for Cauchy 1 when the
+    optimised graph keeps it (whitened squared residual within ``CHI2_6_99``), else 0.
     """
     import gtsam
 
@@ -416,10 +419,14 @@ def optimize(kfs: List[Keyframe], loops: List[Tuple[int, int, np.ndarray]], s: S
         graph.add(gtsam.BetweenFactorPose3(a.index, b.index, gtsam.Pose3(np.linalg.inv(a.odom) @ b.odom), odo))
     n_fixed = graph.size()
     loop_noise = noise(s.loop_sigma)
+    plain = [gtsam.BetweenFactorPose3(tgt, src, gtsam.Pose3(T), loop_noise) for src, tgt, T in loops]
     if robust == "cauchy":
-        loop_noise = gtsam.noiseModel.Robust.Create(gtsam.noiseModel.mEstimator.Cauchy.Create(1.0), loop_noise)
-    for src, tgt, T in loops:
-        graph.add(gtsam.BetweenFactorPose3(tgt, src, gtsam.Pose3(T), loop_noise))
+        kernel = gtsam.noiseModel.Robust.Create(gtsam.noiseModel.mEstimator.Cauchy.Create(CAUCHY_K), loop_noise)
+        for src, tgt, T in loops:
+            graph.add(gtsam.BetweenFactorPose3(tgt, src, gtsam.Pose3(T), kernel))
+    else:
+        for f in plain:
+            graph.add(f)
     if robust == "gnc" and loops:
         params = gtsam.GncLMParams(gtsam.LevenbergMarquardtParams())
         params.setLossType(gtsam.GncLossType.TLS)
@@ -430,10 +437,9 @@ def optimize(kfs: List[Keyframe], loops: List[Tuple[int, int, np.ndarray]], s: S
     else:
         result = gtsam.LevenbergMarquardtOptimizer(graph, init, gtsam.LevenbergMarquardtParams()).optimize()
         weights = np.ones(len(loops))
-        if robust == "cauchy":   # the Cauchy weight 1 / (1 + (r/k)^2) of each loop's whitened residual
-            for i in range(len(loops)):
-                r2 = 2.0 * graph.at(n_fixed + i).error(result)
-                weights[i] = 1.0 / (1.0 + r2)
+        if robust == "cauchy":   # kept: whitened residual consistent with the optimised graph (chi2, 6 dof, 99 %)
+            r2 = np.array([2.0 * f.error(result) for f in plain])
+            weights = (r2 <= CHI2_6_99).astype(np.float64)
     poses = np.stack([result.atPose3(k.index).matrix() for k in kfs])
     return poses, weights
 
@@ -797,3 +803,9 @@ def run_cli(args) -> int:
                          args.device, args.limit, not args.no_plots, args.progress)
     print(f"wrote {args.out}/report.md, policies.csv, summary.json" + (" [INTERRUPTED]" if rep["interrupted"] else ""))
     return 130 if rep["interrupted"] else 0
+
+
+def from_loop_sequence(ls, name: str = "sequence") -> Sequence_:
+    """A generated LoopSequence as if read from its bag (tests, notebooks)."""
+    return Sequence_(name, [np.asarray(c, dtype=np.float64) for c in ls.clouds],
+                     np.arange(len(ls.clouds), dtype=np.int64), np.asarray(ls.poses), ls.frame, ls.world_info())

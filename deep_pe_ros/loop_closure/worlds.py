@@ -6,9 +6,9 @@ Two worlds, both deterministic from a seed of the synthetic **test** split:
   lane), so every place of the way out is revisited, seen from the opposite direction 2–4 m across. The
   left-hand facades of one stretch (buildings, sidewalk, trees) are copied onto a later stretch: repeated
   facades, while the road, parked cars and the other side differ.
-- ``rooms``: a depth camera walked through a row of rooms joined by doorways and back again, looking
-  left and right as it goes. The last room is a twin of the first: same size, same wall on one side
-  (furniture and decor), different furniture elsewhere (identical hotel / office rooms).
+- ``rooms``: a depth camera walked round a ring of four rooms joined by doorways, almost twice, looking
+  left and right as it goes, so the second lap revisits the first. One room twins another: the same
+  shell and one wall's furniture and decor, different furniture elsewhere (identical hotel / office rooms).
 
 Each look-alike pair is an :class:`Alias`: a rigid world→world map ``C`` from a region to its copy, so the
 place-recognition guess of a keyframe at pose ``P_a`` matched to one at ``P_b`` in the copy is
@@ -240,20 +240,23 @@ def street_sequence(seed: int = 0, length: float = 100.0, step: float = 1.0, ali
 
 
 # ============================================================================================= rooms
-def _furnish_wall(mb, rng, placer, p0, p1, n_in, H) -> None:
-    """A wall with baseboard, decor and furniture standing against it (as ``make_room`` furnishes)."""
-    from ..data.scenes import WALL_ITEMS, _aabb, _local, _place, _wall_decor
+def _furnish_wall(mb, rng, placer, p0, p1, n_in, H, door=None) -> None:
+    """Baseboard, decor and furniture against one side of a wall (as ``make_room`` furnishes); ``door``
+    (u0, u1) along the wall stays clear.
+    """
     from ..data.primitives import rot_z
+    from ..data.scenes import WALL_ITEMS, _aabb, _local, _place, _wall_decor
 
     p0, p1, n_in = (np.asarray(v, dtype=np.float64) for v in (p0, p1, n_in))
     L = float(np.linalg.norm(p1 - p0))
     d = (p1 - p0) / L
     yaw = float(np.arctan2(-n_in[0], n_in[1]))
-    mb.wall(p0, p1, 0.0, H)
+    spans = [(0.0, L)] if door is None else [(0.0, door[0]), (door[1], L)]
     bb_h = rng.uniform(0.05, 0.1)
-    c2 = p0 + d * L / 2 + n_in * 0.008
-    mb.box([c2[0], c2[1], bb_h / 2], [L, 0.016, bb_h], rot_z(yaw))
-    _wall_decor(mb, rng, p0, d, n_in, L, H, [])
+    for a, b in spans:
+        c2 = p0 + d * (a + b) / 2 + n_in * 0.008
+        mb.box([c2[0], c2[1], bb_h / 2], [b - a, 0.016, bb_h], rot_z(yaw))
+    _wall_decor(mb, rng, p0, d, n_in, L, H, [] if door is None else [(door[0], door[1], 0.0, 2.1)])
     names = list(WALL_ITEMS)
     p = np.array([WALL_ITEMS[k][1] for k in names])
     for _ in range(int(rng.poisson(L / 1.1))):
@@ -275,9 +278,9 @@ def _furnish_floor(mb, rng, placer, cell) -> None:
 
     names = list(FREE_ITEMS)
     p = np.array([FREE_ITEMS[k][1] for k in names])
-    lo, hi = np.asarray(cell[:2]), np.asarray(cell[2:])
+    lo, hi = np.asarray(cell[:2], dtype=np.float64), np.asarray(cell[2:], dtype=np.float64)
     area = float(np.prod(hi - lo))
-    for _ in range(int(rng.poisson(area / 3.0)) + 1):
+    for _ in range(int(rng.poisson(area / 2.5)) + 2):
         part, (w, dep, h) = _local(FREE_ITEMS[str(rng.choice(names, p=p / p.sum()))][0], rng, 1.0)
         yaw = rng.uniform(0, 2 * np.pi)
         for _ in range(8):
@@ -292,80 +295,114 @@ def _furnish_floor(mb, rng, placer, cell) -> None:
             clutter(mb, rng, box[0], box[1], box[2], box[3], 0.0, 1, max_size=0.4)
 
 
-def _rooms_mesh(rng, n_rooms: int, alias: bool):
-    """A row of rooms along x joined by doorways; with ``alias`` the last one twins the first."""
+# Room (i, j) of the 2 x 2 ring: its four sides as (p0, p1, inward normal, has a door); doors sit mid-wall.
+def _sides(i: int, j: int, W: float, D: float):
+    x0, y0, x1, y1 = i * W, j * D, (i + 1) * W, (j + 1) * D
+    return {"south": ([x0, y0], [x1, y1 - D], [0, 1], j == 1), "north": ([x1, y1], [x0, y1], [0, -1], j == 0),
+            "west": ([x0, y1], [x0, y0], [1, 0], i == 1), "east": ([x1, y0], [x1, y1], [-1, 0], i == 0)}
+
+
+def _rooms_mesh(rng, alias: bool):
+    """Four rooms in a 2 x 2 ring, each joined to its two neighbours by a doorway mid-wall. With
+    ``alias`` room (1, 1) twins room (0, 0): the ring's 180° turn about its centre maps one shell onto the
+    other exactly, and room (0, 0)'s west wall (furniture, decor) is copied to room (1, 1)'s east wall.
+    """
     from ..data.primitives import MeshBuilder
     from ..data.scenes import _Placer
 
-    D, H = rng.uniform(3.8, 4.6), rng.uniform(2.5, 3.0)
-    W = rng.uniform(3.8, 5.0, n_rooms)
+    W, D, H = rng.uniform(4.0, 5.0), rng.uniform(3.8, 4.8), rng.uniform(2.5, 3.0)
     twin_seed = int(rng.integers(2 ** 31))
-    seeds = rng.integers(2 ** 31, size=(n_rooms, 3))
-    if alias:
-        W[-1] = W[0]
-    x0s = np.concatenate([[0.0], np.cumsum(W)])
-    total = float(x0s[-1])
+    seeds = rng.integers(2 ** 31, size=(4, 6))
+    C = _frame(_rz(np.pi), [2 * W, 2 * D, 0.0])
     mb = MeshBuilder()
-    mb.quad([[0, 0, 0], [total, 0, 0], [total, D, 0], [0, D, 0]])
-    mb.quad([[0, 0, H], [0, D, H], [total, D, H], [total, 0, H]])
-    door = (D / 2 - 0.55, D / 2 + 0.55, 0.0, 2.1)
-    for k in range(n_rooms + 1):                  # cross walls; inner ones have a doorway on the walkway
-        x = float(x0s[k])
-        mb.wall([x, 0.0], [x, D], 0.0, H, [] if k in (0, n_rooms) else [door])
-    for k in range(n_rooms):
-        x0, x1 = float(x0s[k]), float(x0s[k + 1])
-        placer = _Placer(np.array([[x0, 0.0, x1, D]]))
-        placer.boxes.append(np.array([x0, D / 2 - 0.8, x1, D / 2 + 0.8]))    # the walkway stays clear
-        far_seed = twin_seed if alias and k in (0, n_rooms - 1) else int(seeds[k, 0])
-        # The far (+y) wall first, from its own stream and a fresh placer: identical in twin rooms.
-        _furnish_wall(mb, np.random.default_rng(far_seed), placer, [x1, D], [x0, D], [0, -1], H)
-        _furnish_wall(mb, np.random.default_rng(int(seeds[k, 1])), placer, [x0, 0.0], [x1, 0.0], [0, 1], H)
-        _furnish_floor(mb, np.random.default_rng(int(seeds[k, 2])), placer, [x0, 0.0, x1, D])
+    mb.quad([[0, 0, 0], [2 * W, 0, 0], [2 * W, 2 * D, 0], [0, 2 * D, 0]])
+    mb.quad([[0, 0, H], [0, 2 * D, H], [2 * W, 2 * D, H], [2 * W, 0, H]])
+    dw = 0.55
+    for k in range(3):                     # walls on the grid lines; the middle ones with two doorways
+        x, y = k * W, k * D
+        mb.wall([x, 0.0], [x, 2 * D], 0.0, H, [] if k != 1 else [(D / 2 - dw, D / 2 + dw, 0, 2.1),
+                                                               (1.5 * D - dw, 1.5 * D + dw, 0, 2.1)])
+        mb.wall([0.0, y], [2 * W, y], 0.0, H, [] if k != 1 else [(W / 2 - dw, W / 2 + dw, 0, 2.1),
+                                                               (1.5 * W - dw, 1.5 * W + dw, 0, 2.1)])
+
+    def placer_for(i, j):
+        pl = _Placer(np.array([[i * W, j * D, (i + 1) * W, (j + 1) * D]]))
+        cx, cy = (i + 0.5) * W, (j + 0.5) * D
+        pl.boxes += [np.array([i * W, cy - 0.8, (i + 1) * W, cy + 0.8]),      # the walkway: a cross through
+                     np.array([cx - 0.8, j * D, cx + 0.8, (j + 1) * D])]      # the centre, door to door
+        return pl
+
+    def furnish_side(target, rng_, pl, i, j, name):
+        p0, p1, n_in, door = _sides(i, j, W, D)[name]
+        L = W if name in ("south", "north") else D
+        _furnish_wall(target, rng_, pl, p0, p1, n_in, H, (L / 2 - dw, L / 2 + dw) if door else None)
+
+    for r, (i, j) in enumerate(((0, 0), (1, 0), (1, 1), (0, 1))):
+        pl = placer_for(i, j)
+        for k, name in enumerate(("south", "north", "west", "east")):
+            if alias and (i, j) == (1, 1) and name == "east":
+                # Room (0, 0)'s west wall, built there with its own placer and turned into place.
+                part, pl0 = MeshBuilder(), placer_for(0, 0)
+                furnish_side(part, np.random.default_rng(twin_seed), pl0, 0, 0, "west")
+                V, T = part.arrays()
+                if len(T):
+                    mb.add(V.astype(np.float64) @ C[:3, :3].T + C[:3, 3], T)
+                for b in pl0.boxes[2:]:
+                    q = np.array([[b[0], b[1]], [b[2], b[3]]]) @ C[:2, :2].T + C[:2, 3]
+                    pl.boxes.append(np.concatenate([q.min(0), q.max(0)]))
+                continue
+            own = twin_seed if alias and (i, j) == (0, 0) and name == "west" else int(seeds[r, k])
+            furnish_side(mb, np.random.default_rng(own), pl, i, j, name)
+        _furnish_floor(mb, np.random.default_rng(int(seeds[r, 4])), pl, [i * W, j * D, (i + 1) * W, (j + 1) * D])
     V, T = mb.arrays()
-    return V, T, D, H, x0s
+    return V, T, W, D, H, C
 
 
-def _walk_poses(x_start: float, x_end: float, y0: float, step: float, rng, sweep_deg: float = 70.0,
-                sweep_len: float = 2.5, turn_frames: int = 24) -> np.ndarray:
-    """Camera poses walking x_start → x_end and back along y ≈ y0, gaze sweeping left and right."""
+def _ring_poses(W: float, D: float, laps: float, step: float, rng, sweep_deg: float = 35.0,
+                sweep_len: float = 2.0) -> np.ndarray:
+    """Camera poses walking the ring of rooms (room centres and the doorways between them) ``laps``
+    times, counter-clockwise, the gaze wandering left and right of the walking direction.
+    """
+    from scipy.interpolate import CubicSpline
+
     from ..data.trajectory import look_rotation
 
-    n = int(np.floor((x_end - x_start) / step)) + 1
-    x = x_start + step * np.arange(n)
-    xs = np.concatenate([x, np.full(turn_frames, x[-1]), x[::-1]])
-    heading = np.concatenate([np.zeros(n), np.linspace(0.0, np.pi, turn_frames + 2)[1:-1], np.full(n, np.pi)])
-    s = np.concatenate([step * np.arange(n), np.full(turn_frames, step * (n - 1)), step * (n - 1 + np.arange(1, n + 1))])
+    pts = np.array([[0.5, 0.5], [1.0, 0.5], [1.5, 0.5], [1.5, 1.0], [1.5, 1.5], [1.0, 1.5], [0.5, 1.5],
+                    [0.5, 1.0], [0.5, 0.5]]) * [W, D]
+    seg = np.concatenate([[0.0], np.cumsum(np.linalg.norm(np.diff(pts, axis=0), axis=1))])
+    spline = CubicSpline(seg / seg[-1], pts, bc_type="periodic")
+    dense = spline(np.linspace(0, 1, 2001))
+    length = float(np.linalg.norm(np.diff(dense, axis=0), axis=1).sum())
+    s = np.arange(0.0, laps * length, step)
+    u = s / length
+    xy = spline(np.mod(u, 1.0))
+    tan = spline(np.mod(u, 1.0), 1)
     ph = rng.uniform(0, 2 * np.pi, 4)
-    ys = y0 + 0.15 * np.sin(2 * np.pi * s / 3.1 + ph[0])
-    yaw = heading + np.deg2rad(sweep_deg) * np.sin(2 * np.pi * s / sweep_len + ph[1])
-    pitch = -0.35 + 0.08 * np.sin(2 * np.pi * s / 1.7 + ph[2])
+    yaw = np.arctan2(tan[:, 1], tan[:, 0]) + np.deg2rad(sweep_deg) * np.sin(2 * np.pi * s / sweep_len + ph[1])
+    pitch = -0.3 + 0.08 * np.sin(2 * np.pi * s / 1.7 + ph[2])
     roll = 0.03 * np.sin(2 * np.pi * s / 2.3 + ph[3])
-    T = np.tile(np.eye(4), (len(xs), 1, 1))
+    T = np.tile(np.eye(4), (len(s), 1, 1))
     T[:, :3, :3] = look_rotation(yaw, pitch, roll)
-    T[:, 0, 3], T[:, 1, 3] = xs, ys
+    T[:, :2, 3] = xy
     T[:, 2, 3] = 1.45 + 0.04 * np.sin(2 * np.pi * s / 1.3 + ph[0])
     return T
 
 
-def rooms_sequence(seed: int = 0, rooms: int = 3, step: float = 0.05, alias: bool = True,
-                   keyframe_every: int = 25, submap: int = 25, sweep_deg: float = 50.0) -> LoopSequence:
-    """A walk through ``rooms`` rooms and back; a depth view every ``step`` metres (and during the turn)."""
+def rooms_sequence(seed: int = 0, laps: float = 1.8, step: float = 0.06, alias: bool = True,
+                   keyframe_every: int = 20, submap: int = 21) -> LoopSequence:
+    """A walk ``laps`` times around a ring of four rooms; a depth view every ``step`` metres."""
     from ..data.generate import scene_rng, scene_seed
     from ..data.pairs import voxel_down
     from ..data.sensors import PinholeCamera, raycasting_scene
 
-    if rooms < 2:
-        raise ValueError(f"rooms: need at least 2, got {rooms}")
+    if not laps > 1.0:
+        raise ValueError(f"laps: a loop needs more than one lap, got {laps:g}")
     rng = scene_rng("indoor", scene_seed("test", seed, 0))
-    V, T, D, H, x0s = _rooms_mesh(rng, rooms, alias)
-    aliases = []
-    if alias:
-        shift = float(x0s[-2] - x0s[0])
-        aliases.append(Alias(_frame(np.eye(3), [shift, 0.0, 0.0]), (float(x0s[0]), 0.0, float(x0s[1]), float(D)),
-                             f"room 1 and room {rooms} are twins: same size and far wall (furniture, decor), "
-                             "other furniture different"))
+    V, T, W, D, H, C = _rooms_mesh(rng, alias)
+    aliases = [Alias(C, (0.0, 0.0, W, D), "room (1, 1) twins room (0, 0): the same shell turned 180 deg, the same "
+                     "west/east wall (furniture and decor), other furniture different")] if alias else []
     scene = raycasting_scene(V, T)
-    poses = _walk_poses(0.9, float(x0s[-1]) - 0.9, D / 2, step, rng, sweep_deg=sweep_deg)
+    poses = _ring_poses(W, D, laps, step, rng)
     cam = PinholeCamera(width=200, height=150)
     voxel = 0.025
     clouds = [voxel_down(cam.render(scene, P, rng), voxel).astype(np.float32) for P in poses]
@@ -375,8 +412,8 @@ def rooms_sequence(seed: int = 0, rooms: int = 3, step: float = 0.05, alias: boo
     sensor = {"sensor_model": "pinhole", "sensor_width": cam.width, "sensor_height": cam.height,
               "sensor_fx": float(cam.fx), "sensor_fy": float(cam.fy), "sensor_min_range": cam.min_range,
               "sensor_max_range": cam.max_range}
-    meta = {"seed": int(seed), "rooms": int(rooms), "room_widths_m": np.diff(x0s).round(3).tolist(),
-            "depth_m": round(float(D), 3), "height_m": round(float(H), 3), "step_m": float(step)}
+    meta = {"seed": int(seed), "room_m": [round(float(W), 3), round(float(D), 3), round(float(H), 3)],
+            "laps": float(laps), "step_m": float(step)}
     return LoopSequence("rooms", clouds, poses, "camera", voxel, sensor, aliases, keyframe_every, submap, meta)
 
 
@@ -385,7 +422,7 @@ def loop_sequence(world: str, seed: int = 0, scale: float = 1.0, alias: bool = T
     if world == "street":
         return street_sequence(seed, length=max(30.0, 100.0 * scale), alias=alias)
     if world == "rooms":
-        return rooms_sequence(seed, rooms=max(2, int(round(3 * scale))), alias=alias)
+        return rooms_sequence(seed, laps=1.0 + 0.8 * scale, alias=alias)
     raise ValueError(f"world: unknown {world!r} (use {', '.join(WORLDS)})")
 
 

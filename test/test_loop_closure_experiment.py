@@ -1,0 +1,307 @@
+"""The SLAM loop-closure experiment (deep_pe_ros/loop_closure): pose graph, candidates, policies, gate fit,
+bags and CLI errors, interruption, and the online node giving the offline decisions.
+
+The fast tests use hand-made trajectories; the slow ones a short generated street loop (30 m and back).
+"""
+
+from __future__ import annotations
+
+import json
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from deep_pe_ros.loop_closure import experiment as ex
+from deep_pe_ros.loop_closure.worlds import Alias
+
+REPO = Path(__file__).resolve().parents[1]
+
+
+def _pose(x, y, yaw=0.0):
+    c, s = np.cos(yaw), np.sin(yaw)
+    T = np.eye(4)
+    T[:2, :2] = [[c, -s], [s, c]]
+    T[:2, 3] = [x, y]
+    return T
+
+
+def _square(n=40, side=10.0):
+    """Ground-truth keyframe poses round a square, twice (so the second lap revisits the first)."""
+    pts = []
+    per = n // 4
+    for k in range(2 * n):
+        e, f = divmod(k % n, per)
+        u = f / per * side
+        xy = [(u, 0), (side, u), (side - u, side), (0, side - u)][e]
+        pts.append(_pose(xy[0], xy[1], e * np.pi / 2))
+    return np.stack(pts)
+
+
+def _drifted(gt, yaw_per_step=0.004):
+    """Odometry with a constant yaw bias per step: relative poses of gt, each turned a little."""
+    out = [gt[0]]
+    bias = _pose(0, 0, yaw_per_step)
+    for a, b in zip(gt[:-1], gt[1:]):
+        out.append(out[-1] @ np.linalg.inv(a) @ b @ bias)
+    return np.stack(out)
+
+
+def _kfs(gt, odom):
+    return [ex.Keyframe(i, i, odom[i], gt[i], np.zeros((0, 3), np.float32)) for i in range(len(gt))]
+
+
+def _ape(kfs, poses):
+    return ex.trajectory_errors(poses, np.stack([k.gt for k in kfs]), np.arange(len(kfs), dtype=float))["ape_rmse_m"]
+
+
+# ----------------------------------------------------------------------------------------- pose graph
+def test_true_loops_remove_drift_and_a_wrong_one_bends_the_map():
+    gt = _square()
+    kfs = _kfs(gt, _drifted(gt))
+    s = ex.Settings.for_kind("outdoor")
+    n = len(gt) // 2
+    true_loops = [(n + i, i, np.linalg.inv(gt[i]) @ gt[n + i]) for i in range(0, n, 5)]
+    wrong = (n + 10, 30, np.linalg.inv(gt[30]) @ gt[n + 10] @ _pose(0.0, 0.0, 0.0) @ _pose(6.0, 0.0))  # 6 m off
+    odo = _ape(kfs, ex.optimize(kfs, [], s)[0])
+    fixed = _ape(kfs, ex.optimize(kfs, true_loops, s)[0])
+    bent = _ape(kfs, ex.optimize(kfs, true_loops + [wrong], s)[0])
+    assert fixed < 0.5 * odo, (odo, fixed)
+    assert bent > 2 * fixed, (fixed, bent)
+    for robust in ("cauchy", "gnc"):
+        poses, w = ex.optimize(kfs, true_loops + [wrong], s, robust)
+        assert w[-1] < 0.5 and (w[:-1] > 0.5).all(), (robust, w)
+        assert _ape(kfs, poses) < 1.5 * fixed, robust
+
+
+# ----------------------------------------------------------------------------------------- candidates
+def test_candidates_radius_in_odometry_and_aliases():
+    gt = _square()
+    kfs = _kfs(gt, gt)
+    s = ex.Settings.for_kind("outdoor", radius=0.5, min_gap=10, alias_radius=1.0)
+    C = _pose(10.0, 10.0, np.pi)       # the bottom edge's look-alike: the top edge, turned about the centre
+    world = {"aliases": [Alias(C, (2.0, -1.0, 8.0, 1.0), "test").to_dict()]}
+    cands = ex.propose(kfs, world, s, seed=0)
+    radius = [c for c in cands if c.origin == "radius"]
+    n = len(gt) // 2
+    assert radius and all(c.source - c.target >= 10 for c in radius)
+    assert {(c.source, c.target) for c in radius} == {(n + i, i) for i in range(n)}
+    for c in radius:   # the guess is the odometry's relative pose (here exact), T_gt the truth
+        assert np.allclose(c.guess, c.T_gt)
+    alias = [c for c in cands if c.origin == "alias"]
+    assert alias, "every bottom-edge keyframe in the box has a look-alike on the top edge"
+    for c in alias:
+        assert c.source > c.target
+        assert np.linalg.norm(c.T_gt[:3, 3]) > 5.0           # different places ...
+        err = ex.pose_errors(c.guess, c.T_gt)[1]
+        assert err > 5.0                                      # ... which the place recogniser aligns as one
+    assert len({(c.source, c.target) for c in alias}) == len(alias)
+
+
+def _check(**kw):
+    base = dict(icp_T=np.eye(4), icp_fitness=0.9, icp_rmse=0.1, reg_T=np.eye(4), confidence=0.9, failed=False,
+                reason="", violation=0.0, hypothesis_confidence=0.9, inliers=100, correspondences=500, agrees=True,
+                time_ms=1.0)
+    base.update(kw)
+    return ex.Check(**base)
+
+
+def test_policy_decisions():
+    s = ex.Settings.for_kind("outdoor", icp_fitness=0.5, icp_rmse=0.2, min_inliers=50)
+    c = ex.Candidate(5, 0, "radius", np.eye(4), np.eye(4), 0.6, "true")
+    d = lambda p, k: ex.decide(p, c, k, s, 0.5, 0.1)[0]  # noqa: E731
+    assert d("accept_all", _check(icp_fitness=0.0)) and not d("odometry", _check())
+    assert d("icp_gate", _check()) and not d("icp_gate", _check(icp_fitness=0.4)) and not d("icp_gate", _check(icp_rmse=0.3))
+    assert d("inlier_gate", _check()) and not d("inlier_gate", _check(inliers=49)) and not d("inlier_gate", _check(agrees=False))
+    assert d("deep_pe", _check()) and not d("deep_pe", _check(confidence=0.49)) and not d("deep_pe", _check(agrees=False))
+    # The free-space gate: a confident pose that violates free space is rejected by deep_pe_fs only.
+    k = _check(failed=True, violation=0.3)
+    assert d("deep_pe", k) and not d("deep_pe_fs", k)
+    assert d("deep_pe_guess", _check(confidence=0.0)) and not d("deep_pe_guess", _check(hypothesis_confidence=0.4))
+    assert d("oracle", _check()) and not ex.decide("oracle", ex.Candidate(5, 0, "alias", np.eye(4), np.eye(4), 0, "aliased"),
+                                                   _check(), s, 0.5, 0.1)[0]
+    acc, T = ex.decide("oracle", c, _check(), s, 0.5, 0.1)
+    assert T is c.T_gt
+
+
+def test_gate_fit_takes_the_cleanest_threshold():
+    far = _pose(5.0, 0.0)
+    items = []
+    for i, (fit, ok) in enumerate([(0.9, True), (0.8, True), (0.7, False), (0.6, True), (0.3, False)]):
+        c = ex.Candidate(10 + i, i, "radius", np.eye(4), np.eye(4), 0.6, "true" if ok else "aliased")
+        items.append((c, _check(icp_fitness=fit, icp_T=np.eye(4) if ok else far, icp_rmse=0.1,
+                                inliers=int(fit * 100), reg_T=np.eye(4) if ok else far)))
+    g = ex.fit_gates(items, "outdoor", 0.3)
+    assert g["icp_fitness"] == pytest.approx(0.8)        # below it the 0.7 wrong loop would pass
+    assert g["min_inliers"] == 80
+
+
+# ----------------------------------------------------------------------------------------- imports, CLI errors
+def test_heavy_dependencies_stay_lazy():
+    code = ("import sys, deep_pe_ros.loop_closure.experiment, deep_pe_ros.loop_closure.worlds, deep_pe_ros.ros.node, "
+            "deep_pe_ros.cli as c; c.build_parser(); "
+            "print(sorted(m for m in ('kiss_icp', 'gtsam', 'evo') if m in sys.modules))")
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, cwd=REPO, check=True)
+    assert out.stdout.strip() == "[]", out.stdout + out.stderr
+
+
+def _cli(*args):
+    return subprocess.run([sys.executable, "-m", "deep_pe_ros.cli", *args], capture_output=True, text=True, cwd=REPO)
+
+
+def test_cli_bad_bag_and_missing_topic_exit_2(tmp_path):
+    r = _cli("loop-closure", str(tmp_path / "nope"), "--out", str(tmp_path / "o"))
+    assert r.returncode == 2 and r.stderr.count("\n") == 1 and "no such file" in r.stderr, r.stderr
+    (tmp_path / "junk").mkdir()
+    (tmp_path / "junk" / "metadata.yaml").write_text("not: [a bag")
+    r = _cli("loop-closure", str(tmp_path / "junk"), "--out", str(tmp_path / "o"))
+    assert r.returncode == 2 and r.stderr.count("\n") == 1 and "cannot open rosbag2 bag" in r.stderr, r.stderr
+    from deep_pe_ros.replay import write_demo_bag
+
+    write_demo_bag(tmp_path / "demo", "sqlite3", "indoor", scans=3, seed=0)
+    r = _cli("loop-closure", str(tmp_path / "demo"), "--out", str(tmp_path / "o"), "--topic", "/velodyne")
+    assert r.returncode == 2 and r.stderr.count("\n") == 1 and "no cloud topic /velodyne" in r.stderr, r.stderr
+    r = _cli("loop-closure", str(tmp_path / "demo"), "--out", str(tmp_path / "o"), "--gt-topic", "/odom")
+    assert r.returncode == 2 and "no ground-truth topic /odom" in r.stderr, r.stderr
+
+
+# ----------------------------------------------------------------------------------------- generated loops
+@pytest.fixture(scope="module")
+def street(tmp_path_factory):
+    """A 30 m street loop as a bag in each storage (the same sequence)."""
+    from deep_pe_ros.loop_closure.worlds import street_sequence, write_loop_bag
+
+    seq = street_sequence(seed=3, length=30.0)
+    d = tmp_path_factory.mktemp("street")
+    info = {st: write_loop_bag(d / st, st, seq=seq) for st in ("mcap", "sqlite3")}
+    return seq, info
+
+
+@pytest.mark.slow
+def test_loop_bag_round_trip_in_both_storages(street):
+    seq, info = street
+    assert seq.aliases and len(seq.clouds) > 60
+    for st in ("mcap", "sqlite3"):
+        got = ex.read_sequence(info[st]["bag"])
+        assert len(got.clouds) == len(seq.clouds)
+        assert np.allclose(got.gt, seq.poses, atol=1e-6)
+        assert got.world["kind"] == "outdoor" and len(got.world["aliases"]) == 1
+        assert np.allclose(got.clouds[5], seq.clouds[5], atol=1e-6)
+        A = Alias.from_dict(got.world["aliases"][0])
+        assert np.allclose(A.C, seq.aliases[0].C)
+
+
+class _AfterN:
+    """An interrupt that fires once ``n`` candidates were checked (a deterministic Ctrl-C)."""
+
+    def __init__(self, n):
+        self.n, self.calls = n, 0
+
+    @property
+    def hit(self):
+        self.calls += 1
+        return self.calls > self.n
+
+
+@pytest.mark.slow
+def test_experiment_on_a_short_street_loop_and_interrupt(street, tmp_path):
+    _, info = street
+    res = ex.run_sequence(info["mcap"]["bag"], tmp_path / "full", limit=4, plots=True, progress=False)
+    s = res.summary
+    assert s["candidates_checked"] == 4 and set(s["policies"]) == set(ex.POLICIES)
+    assert (tmp_path / "full" / "trajectories.png").stat().st_size > 10_000
+    rows = (tmp_path / "full" / "candidates.csv").read_text().splitlines()
+    assert len(rows) == 5 and rows[0].split(",") == list(ex.CANDIDATE_FIELDS)
+    assert s["policies"]["oracle"]["wrong"] == 0
+    # Interrupted after two candidates: both rows are on disk and the summary says so.
+    part = ex.run_sequence(info["sqlite3"]["bag"], tmp_path / "part", plots=False, progress=False,
+                           interrupt=_AfterN(2))
+    assert part.summary["interrupted"] and part.summary["candidates_checked"] == 2
+    assert len((tmp_path / "part" / "candidates.csv").read_text().splitlines()) == 3
+    assert json.loads((tmp_path / "part" / "summary.json").read_text())["interrupted"] is True
+
+
+# ----------------------------------------------------------------------------------------- online == offline
+@pytest.mark.ros
+@pytest.mark.slow
+def test_online_node_gives_the_offline_decisions(street):
+    """Keyframe clouds + the guess into register_node (~/hypothesis); its ~/failure, ~/confidence,
+    ~/transform and ~/hypothesis_confidence give the same Deep-PE decisions as the offline checks."""
+    import rclpy
+    import ros_helpers as rh
+    from geometry_msgs.msg import TransformStamped
+    from rclpy.qos import QoSProfile, ReliabilityPolicy
+    from std_msgs.msg import Float32
+
+    from deep_pe_ros.config import preset
+    from deep_pe_ros.geometry import matrix_to_quaternion
+    from deep_pe_ros.pipeline import Pipeline
+    from deep_pe_ros.structures import Cloud  # noqa: F401  (the offline path builds Clouds)
+
+    seq, _ = street
+    sq = ex.from_loop_sequence(seq)
+    s = ex.Settings.for_kind("outdoor")
+    kfs = ex.make_keyframes(sq, ex.kiss_odometry(sq.clouds, s, False), s)
+    cands = ex.propose(kfs, sq.world, s)
+    ex.label_candidates(cands, kfs, 0.3)
+    pick = [c for c in cands if c.label == "true"][:2] + [c for c in cands if c.label == "aliased"][:1]
+    assert len(pick) == 3, [c.label for c in cands]
+    params = {"config": "outdoor", "evaluator": "deep_pe", "lambda": 0.5, "pairing": "synchronized",
+              "reliable_qos": True, "device": "cpu", **sq.world["sensor"]}
+    cfg = preset("outdoor", lambda_=0.5, device="cpu", **sq.world["sensor"])
+    pipe = Pipeline(cfg)
+    offline = [ex.check_candidate(pipe, kfs, c, s) for c in pick]
+
+    def hyp_msg(M, st):
+        m = TransformStamped()
+        m.header.stamp, m.header.frame_id, m.child_frame_id = st, "kf_target", "kf_source"
+        m.transform.translation.x, m.transform.translation.y, m.transform.translation.z = (float(v) for v in M[:3, 3])
+        r = m.transform.rotation
+        r.x, r.y, r.z, r.w = (float(v) for v in matrix_to_quaternion(M[:3, :3]))
+        return m
+
+    rh.setup_ros_env()
+    ctx = rclpy.Context()
+    rclpy.init(context=ctx)
+    node = rh.NodeProcess(params)
+    client = None
+    try:
+        client = rh.Client("slam_backend", context=ctx)
+        qos = QoSProfile(depth=10, reliability=ReliabilityPolicy.RELIABLE)
+        pub_h = client.node.create_publisher(TransformStamped, f"/{rh.NODE}/hypothesis", qos)
+        scores = []
+        sub = client.node.create_subscription(Float32, f"/{rh.NODE}/hypothesis_confidence",
+                                              lambda m: client._add(scores, m.data), qos)
+        node.wait_ready(120)
+        client.wait_connected()
+        assert rh.wait_until(lambda: pub_h.get_subscription_count() >= 1 and sub.get_publisher_count() >= 1, 30)
+        client.warm_up(rh.cloud_msg(kfs[0].cloud[:500], "kf_target", rh.stamp(1)))
+        online = []
+        for k, c in enumerate(pick):
+            st = rh.stamp(100 + k)
+            n_tf = len(client.transforms)
+            pub_h.publish(hyp_msg(c.guess, st))
+            assert rh.wait_until(lambda: client.last_diag().get("hypotheses_waiting") == "1", 10), client.last_diag()
+            client.publish_pair(rh.cloud_msg(kfs[c.source].cloud, "kf_source", st),
+                                rh.cloud_msg(kfs[c.target].cloud, "kf_target", st))
+            client.wait_results(k + 1, 120)
+            assert rh.wait_until(lambda: len(scores) == k + 1, 60), node.log()
+            failed = client.failures[k]
+            T = rh.transform_to_matrix(client.transforms[-1]) if len(client.transforms) > n_tf else None
+            online.append((failed, client.confidences[k], scores[k], T))
+    finally:
+        if client is not None:
+            client.close()
+        node.stop()
+        rclpy.shutdown(context=ctx)
+    for c, k, (failed, conf, hyp, T) in zip(pick, offline, online):
+        agrees = T is not None and ex.agrees_with(T, c.guess, s)
+        on_fs = (not failed) and agrees                      # deep_pe_fs from the node's outputs
+        assert on_fs == ex.decide("deep_pe_fs", c, k, s, 0.5, cfg.max_violation)[0], (c.label, k, failed, conf)
+        assert (hyp >= 0.5) == ex.decide("deep_pe_guess", c, k, s, 0.5, cfg.max_violation)[0], (c.label, k, hyp)
+        assert conf == pytest.approx(k.confidence, abs=0.02) and hyp == pytest.approx(k.hypothesis_confidence, abs=0.02)
+        if T is not None:
+            rre, rte = ex.pose_errors(T, k.reg_T)
+            assert rre < 1.0 and rte < 0.1
