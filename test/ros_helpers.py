@@ -257,6 +257,20 @@ def cloud_msg(points, frame: str, st):
     return to_pointcloud2(points, frame_id=frame, stamp=st)
 
 
+def hypothesis_msg(M: np.ndarray, st, parent: str, child: str):
+    """A ``~/hypothesis`` TransformStamped: ``M`` maps ``child`` (source) points into ``parent`` (target)."""
+    from geometry_msgs.msg import TransformStamped
+
+    from deep_pe_ros.geometry import matrix_to_quaternion
+
+    m = TransformStamped()
+    m.header.stamp, m.header.frame_id, m.child_frame_id = st, parent, child
+    m.transform.translation.x, m.transform.translation.y, m.transform.translation.z = (float(v) for v in M[:3, 3])
+    r = m.transform.rotation
+    r.x, r.y, r.z, r.w = (float(v) for v in matrix_to_quaternion(M[:3, :3]))
+    return m
+
+
 def transform_to_matrix(m) -> np.ndarray:
     from deep_pe_ros.geometry import quaternion_to_matrix
 

@@ -145,7 +145,7 @@ def test_node_scores_hypotheses_end_to_end(test_pairs, verified):
     from rclpy.qos import QoSProfile, ReliabilityPolicy
     from std_msgs.msg import Float32
 
-    from deep_pe_ros.geometry import matrix_to_quaternion, rre_deg, rte_m
+    from deep_pe_ros.geometry import rre_deg, rte_m
 
     real = rh.load_real_pair()
     if real is not None:
@@ -155,12 +155,7 @@ def test_node_scores_hypotheses_end_to_end(test_pairs, verified):
         src, tgt, T = p["src"], p["tgt"], p["T"]
 
     def hyp_msg(M, st):
-        m = TransformStamped()
-        m.header.stamp, m.header.frame_id, m.child_frame_id = st, "map", "camera"
-        m.transform.translation.x, m.transform.translation.y, m.transform.translation.z = (float(v) for v in M[:3, 3])
-        r = m.transform.rotation
-        r.x, r.y, r.z, r.w = (float(v) for v in matrix_to_quaternion(M[:3, :3]))
-        return m
+        return rh.hypothesis_msg(M, st, "map", "camera")
 
     rh.setup_ros_env()
     ctx = rclpy.Context()

@@ -113,15 +113,18 @@ def test_policy_decisions():
     c = ex.Candidate(5, 0, "radius", np.eye(4), np.eye(4), 0.6, "true")
     d = lambda p, k: ex.decide(p, c, k, s, 0.5, 0.1)[0]  # noqa: E731
     assert d("accept_all", _check(icp_fitness=0.0)) and not d("odometry", _check())
-    assert d("icp_gate", _check()) and not d("icp_gate", _check(icp_fitness=0.4)) and not d("icp_gate", _check(icp_rmse=0.3))
-    assert d("inlier_gate", _check()) and not d("inlier_gate", _check(inliers=49)) and not d("inlier_gate", _check(agrees=False))
-    assert d("deep_pe", _check()) and not d("deep_pe", _check(confidence=0.49)) and not d("deep_pe", _check(agrees=False))
+    assert d("icp_gate", _check()) and not d("icp_gate", _check(icp_fitness=0.4))
+    assert not d("icp_gate", _check(icp_rmse=0.3))
+    assert d("inlier_gate", _check()) and not d("inlier_gate", _check(inliers=49))
+    assert not d("inlier_gate", _check(agrees=False))
+    assert d("deep_pe", _check()) and not d("deep_pe", _check(confidence=0.49))
+    assert not d("deep_pe", _check(agrees=False))
     # The free-space gate: a confident pose that violates free space is rejected by deep_pe_fs only.
     k = _check(failed=True, violation=0.3)
     assert d("deep_pe", k) and not d("deep_pe_fs", k)
     assert d("deep_pe_guess", _check(confidence=0.0)) and not d("deep_pe_guess", _check(hypothesis_confidence=0.4))
-    assert d("oracle", _check()) and not ex.decide("oracle", ex.Candidate(5, 0, "alias", np.eye(4), np.eye(4), 0, "aliased"),
-                                                   _check(), s, 0.5, 0.1)[0]
+    alias = ex.Candidate(5, 0, "alias", np.eye(4), np.eye(4), 0, "aliased")
+    assert d("oracle", _check()) and not ex.decide("oracle", alias, _check(), s, 0.5, 0.1)[0]
     acc, T = ex.decide("oracle", c, _check(), s, 0.5, 0.1)
     assert T is c.T_gt
 
@@ -228,7 +231,8 @@ def test_experiment_on_a_short_street_loop_and_interrupt(street, tmp_path):
 @pytest.mark.slow
 def test_online_node_gives_the_offline_decisions(street):
     """Keyframe clouds + the guess into register_node (~/hypothesis); its ~/failure, ~/confidence,
-    ~/transform and ~/hypothesis_confidence give the same Deep-PE decisions as the offline checks."""
+    ~/transform and ~/hypothesis_confidence give the same Deep-PE decisions as the offline checks.
+    """
     import rclpy
     import ros_helpers as rh
     from geometry_msgs.msg import TransformStamped
@@ -236,9 +240,7 @@ def test_online_node_gives_the_offline_decisions(street):
     from std_msgs.msg import Float32
 
     from deep_pe_ros.config import preset
-    from deep_pe_ros.geometry import matrix_to_quaternion
     from deep_pe_ros.pipeline import Pipeline
-    from deep_pe_ros.structures import Cloud  # noqa: F401  (the offline path builds Clouds)
 
     seq, _ = street
     sq = ex.from_loop_sequence(seq)
@@ -253,14 +255,6 @@ def test_online_node_gives_the_offline_decisions(street):
     cfg = preset("outdoor", lambda_=0.5, device="cpu", **sq.world["sensor"])
     pipe = Pipeline(cfg)
     offline = [ex.check_candidate(pipe, kfs, c, s) for c in pick]
-
-    def hyp_msg(M, st):
-        m = TransformStamped()
-        m.header.stamp, m.header.frame_id, m.child_frame_id = st, "kf_target", "kf_source"
-        m.transform.translation.x, m.transform.translation.y, m.transform.translation.z = (float(v) for v in M[:3, 3])
-        r = m.transform.rotation
-        r.x, r.y, r.z, r.w = (float(v) for v in matrix_to_quaternion(M[:3, :3]))
-        return m
 
     rh.setup_ros_env()
     ctx = rclpy.Context()
@@ -282,7 +276,7 @@ def test_online_node_gives_the_offline_decisions(street):
         for k, c in enumerate(pick):
             st = rh.stamp(100 + k)
             n_tf = len(client.transforms)
-            pub_h.publish(hyp_msg(c.guess, st))
+            pub_h.publish(rh.hypothesis_msg(c.guess, st, "kf_target", "kf_source"))
             assert rh.wait_until(lambda: client.last_diag().get("hypotheses_waiting") == "1", 10), client.last_diag()
             client.publish_pair(rh.cloud_msg(kfs[c.source].cloud, "kf_source", st),
                                 rh.cloud_msg(kfs[c.target].cloud, "kf_target", st))

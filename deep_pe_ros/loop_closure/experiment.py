@@ -446,7 +446,7 @@ def optimize(kfs: List[Keyframe], loops: List[Tuple[int, int, np.ndarray]], s: S
 
 # ============================================================================================= metrics
 def trajectory_errors(est: np.ndarray, gt: np.ndarray, stamps_s: np.ndarray, rpe_delta: int = 1) -> dict:
-    """evo APE (translation, SE(3)-aligned) and RPE (translation, per ``rpe_delta`` keyframes): RMSE in m."""
+    """Evo APE (translation, SE(3)-aligned) and RPE (translation, per ``rpe_delta`` keyframes): RMSE in m."""
     from evo.core import metrics
     from evo.core.trajectory import PoseTrajectory3D
 
@@ -492,7 +492,8 @@ def _cand_row(i: int, c: Candidate, k: Check, kfs: List[Keyframe]) -> list:
     i_rre, i_rte = pose_errors(k.icp_T, c.T_gt)
     r_rre, r_rte = pose_errors(k.reg_T, c.T_gt)
     return ([i, c.source, c.target, kfs[c.source].scan, kfs[c.target].scan, c.origin, c.label, _fmt(c.overlap),
-             _fmt(float(np.linalg.norm(c.T_gt[:3, 3]))), _fmt(g_rre), _fmt(g_rte), _fmt(k.icp_fitness), _fmt(k.icp_rmse),
+             _fmt(float(np.linalg.norm(c.T_gt[:3, 3]))), _fmt(g_rre), _fmt(g_rte), _fmt(k.icp_fitness),
+             _fmt(k.icp_rmse),
              _fmt(i_rre), _fmt(i_rte), _fmt(k.confidence), int(k.failed), k.reason, _fmt(k.violation),
              _fmt(k.hypothesis_confidence), k.inliers, k.correspondences, _fmt(r_rre), _fmt(r_rte), int(k.agrees),
              _fmt(k.time_ms, "{:.1f}")]

@@ -13,7 +13,8 @@ TABLE_POLICIES = ("odometry", "accept_all", "icp_gate", "inlier_gate", "deep_pe"
 
 def plot_sequence(path, kfs, res: Dict[str, dict], title: str) -> None:
     """One panel per policy: ground truth, the optimised trajectory (SE(3)-aligned), accepted loops as
-    edges coloured correct (green) / wrong (red)."""
+    edges coloured correct (green) / wrong (red).
+    """
     from matplotlib.backends.backend_agg import FigureCanvasAgg
     from matplotlib.figure import Figure
 
@@ -78,7 +79,8 @@ def markdown(summaries: List[dict], gates: Optional[dict] = None) -> str:
                      f"{s['path_length_m']} m; candidates {s['candidates_checked']}: {lab['true']} true, "
                      f"{lab['other']} other, {lab['aliased']} aliased")
         lines.append("")
-        lines.append("| policy | accepted | wrong (aliased) | precision | recall | APE RMSE m | APE max m | RPE RMSE m | "
+        lines.append("| policy | accepted | wrong (aliased) | precision | recall | APE RMSE m | APE max m | "
+                     "RPE RMSE m | "
                      "APE / oracle |")
         lines.append("|---|---|---|---|---|---|---|---|---|")
         ora = s["policies"]["oracle"]["ape_rmse_m"]
@@ -88,7 +90,8 @@ def markdown(summaries: List[dict], gates: Optional[dict] = None) -> str:
                 continue
             ratio = f"{r['ape_rmse_m'] / ora:.2f}" if ora > 0 else "n/a"
             lines.append(f"| {p} | {r['accepted']} | {r['wrong']} ({r['wrong_aliased']}) | {_pct(r['precision'])} | "
-                         f"{_pct(r['recall'])} | {r['ape_rmse_m']:.3f} | {r['ape_max_m']:.3f} | {r['rpe_rmse_m']:.3f} | "
+                         f"{_pct(r['recall'])} | {r['ape_rmse_m']:.3f} | {r['ape_max_m']:.3f} | "
+                         f"{r['rpe_rmse_m']:.3f} | "
                          f"{ratio} |")
         lines.append("")
     tot = totals(summaries)
@@ -96,7 +99,8 @@ def markdown(summaries: List[dict], gates: Optional[dict] = None) -> str:
     lines.append(f"### All {len(summaries)} sequences: {n['true']} true, {n['other']} other, {n['aliased']} aliased "
                  "candidates")
     lines.append("")
-    lines.append("| policy | accepted | wrong (aliased) | precision | recall | APE / oracle, mean | APE / oracle, max |")
+    lines.append("| policy | accepted | wrong (aliased) | precision | recall | APE / oracle, mean | "
+                 "APE / oracle, max |")
     lines.append("|---|---|---|---|---|---|---|")
     for p, r in tot.items():
         mean = "n/a" if r["ape_ratio_mean"] is None else f"{r['ape_ratio_mean']:.2f}"

@@ -235,7 +235,8 @@ def street_sequence(seed: int = 0, length: float = 100.0, step: float = 1.0, ali
               "sensor_v_min_deg": float(lidar.v_fov_deg[0]), "sensor_v_max_deg": float(lidar.v_fov_deg[1]),
               "sensor_max_range": float(lidar.max_range)}
     meta = {"seed": int(seed), "length_m": float(length), "step_m": float(step), "uturn_scans": int(n_turn),
-            "road_half_m": float(street.road_half), "objects_cleared_from_path": cleared, "lanes": "out at -0.3, back at +0.3 road half-widths"}
+            "road_half_m": float(street.road_half), "objects_cleared_from_path": cleared,
+            "lanes": "out at -0.3, back at +0.3 road half-widths"}
     return LoopSequence("street", clouds, poses, "lidar", voxel, sensor, aliases, keyframe_every, 1, meta)
 
 
@@ -464,7 +465,9 @@ def run_cli_make_loop_bag(args) -> int:
         raise ValueError(f"loop-scale: must be > 0, got {args.loop_scale}")
     info = write_loop_bag(args.out, args.storage, world, args.seed, rate=args.rate, scale=args.loop_scale,
                           topic=args.topic)
-    print(f"wrote {info['bag']} ({info['storage']}, {info['bytes'] / 1e6:.2f} MB): {world} loop, {info['scans']} clouds "
+    print(f"wrote {info['bag']} ({info['storage']}, {info['bytes'] / 1e6:.2f} MB): {world} loop, "
+          f"{info['scans']} clouds "
           f"on {info['topic']} [{info['frame']}] ({min(info['points'])}-{max(info['points'])} points), "
-          f"{info['scans']} poses on {info['gt_topic']} [world], {info['aliases']} look-alike region(s) on {WORLD_TOPIC}")
+          f"{info['scans']} poses on {info['gt_topic']} [world], {info['aliases']} look-alike region(s) on "
+          f"{WORLD_TOPIC}")
     return 0
