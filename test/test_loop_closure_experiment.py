@@ -244,7 +244,7 @@ def test_online_node_gives_the_offline_decisions(street):
 
     seq, _ = street
     sq = ex.from_loop_sequence(seq)
-    s = ex.Settings.for_kind("outdoor")
+    s = ex.Settings.for_kind("outdoor", min_gap=4)     # a 30 m street: its look-alikes are 4-5 keyframes apart
     kfs = ex.make_keyframes(sq, ex.kiss_odometry(sq.clouds, s, False), s)
     cands = ex.propose(kfs, sq.world, s)
     ex.label_candidates(cands, kfs, 0.3)
