@@ -16,13 +16,14 @@ from typing import Dict, Optional, Union
 import numpy as np
 
 from . import features as feat
-from . import matching, sc2pcr, visibility
+from . import matching, sc2pcr
 from .clouds import clean
 from .config import Config, preset
 from .evaluators import Evaluator, PairContext, correspondence_count, get_evaluator
 from .structures import Candidates, Cloud, Features, Result
 
 CloudLike = Union[Cloud, np.ndarray]
+WARMUP_POINTS = 3000          # points per cloud of Pipeline.warmup's synthetic pair
 
 
 def _as_cloud(c: CloudLike, what: str) -> Cloud:
@@ -153,6 +154,8 @@ def select(prep: Prepared, evaluator: Evaluator, config: Optional[Config] = None
 
 def chosen_violation(ctx: PairContext, cfg: Config, T: np.ndarray) -> Optional[float]:
     """Free-space violation share of pose T when a sensor model is known (else None)."""
+    from . import visibility  # torch at import: not before a pair needs it (cheap CLI start-up)
+
     pv = visibility.from_config(ctx, cfg)
     if pv is None:
         return None
@@ -164,27 +167,36 @@ class Pipeline:
 
     def __init__(self, config: Optional[Config] = None, evaluator: Optional[Evaluator] = None,
                  warmup: bool = True):
+        t0 = time.perf_counter()
         self._config = (config or preset("indoor")).validate()
         self._evaluator = evaluator or get_evaluator(self._config.evaluator, self._config)
         self._target = None              # (key, Features) of the last target
         self.target_reuses = 0
+        self.startup_s: Dict[str, float] = {"evaluator": time.perf_counter() - t0}   # start-up phases
         if warmup:
+            t0 = time.perf_counter()
             self.warmup()
+            self.startup_s["warm-up"] = time.perf_counter() - t0
 
-    def warmup(self) -> None:
-        """Register a small synthetic pair once so torch/Open3D first-call costs land at start-up,
-        not on the first real pair (they are ~1–2 s).
+    def warmup(self, points: int = WARMUP_POINTS) -> Optional[Result]:
+        """Register a small synthetic pair once so the first-call costs of torch, Open3D and scipy
+        (~1–2 s: lazy imports, kernel and thread-pool set-up) land at start-up, not on the first real pair.
+
+        It only has to reach every stage once (features, matching, SC2-PCR, the evaluator and its trust
+        head, refinement, visibility), not to be big: ``points`` per cloud give a few dozen candidates.
+        Returns the warm-up's Result (None if it failed, which never stops a pipeline from starting).
         """
         v = self._config.voxel_size
         rng = np.random.default_rng(0)
-        pts = rng.uniform(0.0, 20.0 * v, (3000, 3))
-        pts[:1000, 2] = 0.0                       # a floor and a wall give normals something to do
-        pts[1000:2000, 0] = 0.0
+        pts = rng.uniform(0.0, 10.0 * v, (points, 3))
+        third = points // 3
+        pts[:third, 2] = 0.0                       # a floor and a wall give normals something to do
+        pts[third:2 * third, 0] = 0.0
         moved = pts @ np.array([[0.995, -0.0998, 0.0], [0.0998, 0.995, 0.0], [0.0, 0.0, 1.0]]).T + v
         try:
-            select(prepare(pts, moved, self._config), self._evaluator, self._config)
+            return select(prepare(pts, moved, self._config), self._evaluator, self._config)
         except Exception:  # noqa: BLE001 - a warm-up must never stop a pipeline from starting
-            pass
+            return None
 
     @property
     def config(self) -> Config:

@@ -220,7 +220,7 @@ def test_object_success_uses_the_pair_voxel(monkeypatch, voxel, chosen_ok):
     prep = SimpleNamespace(ctx=SimpleNamespace(corr=_Corr()), candidates=cands, cc=np.array([5.0, 4.0]),
                            timings_ms={"features": 1.0, "matching": 1.0, "sc2pcr": 1.0}, num_hypotheses=0)
     monkeypatch.setattr(runner_mod, "prepare", lambda *a, **k: prep)
-    monkeypatch.setattr(runner_mod, "visibility", SimpleNamespace(from_config=lambda *a: None))
+    monkeypatch.setattr("deep_pe_ros.visibility.from_config", lambda *a: None)
     monkeypatch.setattr(runner_mod, "refine", lambda T, *a: T)
     ev = SimpleNamespace(score=lambda c, ctx: SimpleNamespace(score=np.array([1.0, 0.0])))   # prefers 1.5 cm
     monkeypatch.setattr(runner_mod, "get_evaluator", lambda name, cfg: ev)

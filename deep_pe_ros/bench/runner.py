@@ -18,7 +18,6 @@ from typing import Dict, List, Optional
 
 import numpy as np
 
-from .. import visibility
 from ..config import EVALUATORS, preset
 from ..evaluators import EvaluatorUnavailable, get_evaluator
 from ..metrics import inlier_ratio, is_success, pose_errors
@@ -80,6 +79,8 @@ class _Evaluators:
 
 
 def _pair_record(pair: dict, set_name: str, opts: BenchOptions, evs: _Evaluators, peers: Dict[str, object]) -> dict:
+    from .. import visibility  # imports torch: not at module import (``deep-pe bench --help`` stays cheap)
+
     kind = pair["kind"] or "indoor"
     T_gt = pair["T"]
     overrides = {"delta": opts.delta}

@@ -10,15 +10,25 @@ overlaps. The maximum keeps a small fragment that lies wholly inside a big one o
 from __future__ import annotations
 
 from dataclasses import dataclass, field
+from typing import TYPE_CHECKING
 
 import numpy as np
-from scipy.spatial import cKDTree
 
 from ..geometry import rotation_about
 from .objects import TriangulationScanner, make_object, turntable_poses
 from .scenes import make_room, make_street
 from .sensors import PinholeCamera, SpinningLidar, raycasting_scene
 from .trajectory import RoomTrajectory, drive_poses
+
+if TYPE_CHECKING:
+    from scipy.spatial import cKDTree
+
+
+def _kdtree(points: np.ndarray) -> cKDTree:
+    """A KD-tree (scipy, imported on first use, so that importing the data package stays cheap)."""
+    from scipy.spatial import cKDTree
+
+    return cKDTree(points)
 
 # "none": hard negatives, two views that share (almost) nothing
 BINS = {"hi": (0.30, 1.0), "lo": (0.10, 0.30), "any": (0.10, 1.0), "none": (0.0, 0.02)}
@@ -54,8 +64,8 @@ def overlap_ratio(src: np.ndarray, tgt: np.ndarray, T: np.ndarray, voxel: float,
     t = voxel_down(np.asarray(tgt, np.float64), voxel)
     if len(s) == 0 or len(t) == 0:
         return 0.0
-    st = _overlap_world(s, cKDTree(t), voxel)
-    return max(st, _overlap_world(t, cKDTree(s), voxel)) if symmetric else st
+    st = _overlap_world(s, _kdtree(t), voxel)
+    return max(st, _overlap_world(t, _kdtree(s), voxel)) if symmetric else st
 
 
 def _overlap_world(a_world: np.ndarray, tree_b: cKDTree, voxel: float) -> float:
@@ -174,7 +184,7 @@ def indoor_scene_pairs(scene_seed: int, rng: np.random.Generator, lo: float, hi:
         frags.append((pts, first))
         w = transform(first, voxel_down(pts.astype(np.float64), voxel))  # voxelised in its own frame
         worlds.append(w)
-        trees.append(cKDTree(w))
+        trees.append(_kdtree(w))
     ov = np.zeros((K, K))
     for i in range(K):
         for j in range(K):
@@ -229,7 +239,7 @@ def outdoor_scene_pairs(scene_seed: int, rng: np.random.Generator, lo: float, hi
                 pts = _cap(pts, params.max_points, srng)
             pts = pts.astype(np.float32)
             w = transform(poses[k], voxel_down(pts.astype(np.float64), voxel))  # voxelised in its own frame
-            cache[k] = (pts, w, cKDTree(w))
+            cache[k] = (pts, w, _kdtree(w))
         return cache[k]
 
     out, used = [], set()
@@ -306,7 +316,7 @@ def _object_scans(scene_seed: int, rng: np.random.Generator, params: ObjectParam
         w = transform(P, voxel_down(pts.astype(np.float64), voxel))  # voxelised in its own frame
         meta = {"azimuth_deg": round(az, 3), "elevation_deg": round(el, 3), "standoff": round(dist, 5),
                 **{k2: (round(v, 6) if isinstance(v, float) else v) for k2, v in st.items()}}
-        scans.append({"pts": pts, "pose": P, "world": w, "tree": cKDTree(w) if len(w) else None, "meta": meta})
+        scans.append({"pts": pts, "pose": P, "world": w, "tree": _kdtree(w) if len(w) else None, "meta": meta})
     return obj, baseline, scans
 
 

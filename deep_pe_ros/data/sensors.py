@@ -8,13 +8,17 @@ from __future__ import annotations
 
 import json
 from dataclasses import asdict, dataclass
-from typing import Optional
+from typing import TYPE_CHECKING, Optional
 
 import numpy as np
-import open3d as o3d
+
+if TYPE_CHECKING:
+    import open3d as o3d
 
 
 def raycasting_scene(vertices: np.ndarray, triangles: np.ndarray) -> o3d.t.geometry.RaycastingScene:
+    import open3d as o3d  # here, not at module import: ``deep-pe data --help`` stays cheap
+
     scene = o3d.t.geometry.RaycastingScene()
     scene.add_triangles(o3d.core.Tensor(np.ascontiguousarray(vertices, dtype=np.float32)),
                         o3d.core.Tensor(np.ascontiguousarray(triangles, dtype=np.uint32)))
@@ -23,6 +27,8 @@ def raycasting_scene(vertices: np.ndarray, triangles: np.ndarray) -> o3d.t.geome
 
 def cast(scene, origins: np.ndarray, directions: np.ndarray):
     """Ray parameter (in units of |direction|, inf on a miss) and |cos| of the incidence angle."""
+    import open3d as o3d
+
     rays = np.concatenate([np.broadcast_to(origins, directions.shape), directions], 1).astype(np.float32)
     out = scene.cast_rays(o3d.core.Tensor(rays))
     t = out["t_hit"].numpy().astype(np.float64)

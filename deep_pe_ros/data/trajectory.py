@@ -7,7 +7,6 @@ the LiDAR the REP-103 frame (x forward, y left, z up).
 from __future__ import annotations
 
 import numpy as np
-from scipy.interpolate import CubicSpline
 
 from .scenes import Room, Street
 
@@ -49,6 +48,8 @@ class RoomTrajectory:
         self.pitch0 = -rng.uniform(0.25, 0.5)
 
     def _loop(self, room: Room, rng: np.random.Generator, margin: float):
+        from scipy.interpolate import CubicSpline  # here: importing data stays cheap
+
         cells = room.cells
         area = (cells[:, 2] - cells[:, 0]) * (cells[:, 3] - cells[:, 1])
         for attempt in range(40):

@@ -19,6 +19,7 @@ import warnings
 from pathlib import Path
 from typing import Optional, Tuple
 
+import numpy as np
 import torch
 
 from .deep_pe import Arch, DeepPENet
@@ -95,7 +96,8 @@ def unpack(obj: dict, path, device="cpu") -> Tuple[DeepPENet, dict]:
         if not isinstance(v, torch.Tensor) or tuple(v.shape) != tuple(own[k].shape):
             shape = tuple(v.shape) if isinstance(v, torch.Tensor) else type(v).__name__
             _fail(path, f"parameter {k} has shape {shape}, architecture needs {tuple(own[k].shape)}")
-        if v.is_floating_point() and not bool(torch.isfinite(v).all()):
+        # numpy, not torch.isfinite: 26 tiny parallel torch ops cost ~0.2 s on a busy 2-core box
+        if v.is_floating_point() and not np.isfinite(v.detach().cpu().float().numpy()).all():
             _fail(path, f"parameter {k} has non-finite values")
     model.load_state_dict(sd, strict=True)
     model.to(device).eval()

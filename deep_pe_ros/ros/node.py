@@ -33,6 +33,7 @@ from deep_pe_ros.config import ConfigError
 from deep_pe_ros.geometry import matrix_to_quaternion, quaternion_to_matrix, transform_points
 from deep_pe_ros.ros import params as P
 from deep_pe_ros.ros.pointcloud2 import PointCloudError, read_xyz, to_pointcloud2
+from deep_pe_ros.startup import Phases
 from deep_pe_ros.structures import Cloud
 
 NODE_NAME = "register_node"
@@ -288,7 +289,11 @@ class StartupError(RuntimeError):
 class RegisterNode(Node):
     """Subscribes two clouds, registers pairs in a worker thread, publishes pose/confidence/failure."""
 
-    def __init__(self, **kwargs):
+    def __init__(self, startup: Optional[Phases] = None, **kwargs):
+        """``startup``: the phases timed so far (``main`` passes interpreter, imports and rclpy.init);
+        the node adds its own and logs the breakdown just before ``ready``.
+        """
+        startup = startup or Phases(first=None)
         super().__init__(NODE_NAME, allow_undeclared_parameters=False,
                          automatically_declare_parameters_from_overrides=False, **kwargs)
         self._throttle = KeyedThrottle(5.0)
@@ -298,7 +303,8 @@ class RegisterNode(Node):
             self._cfg = P.config_from(values)
         except ConfigError as e:
             raise StartupError(str(e)) from None
-        self._pipe = self._make_pipeline(self._cfg)
+        startup.mark("parameters")
+        self._pipe = self._make_pipeline(self._cfg, startup)
         self._run_cfg = self._cfg       # the Config the worker's pipeline runs with
         self._next_pipe = None          # rebuilt by a parameter change, swapped in by the worker
         self._next_cfg = None
@@ -350,6 +356,9 @@ class RegisterNode(Node):
         self.add_pre_set_parameters_callback(self._expand_preset)
         self.add_on_set_parameters_callback(self._validate_parameters)
         self.add_post_set_parameters_callback(self._apply_parameters)
+        startup.mark("topics")
+        self.startup = startup
+        self.get_logger().info(f"start-up {startup.summary()}")
         self.get_logger().info(
             f"ready: evaluator={self._cfg.evaluator} config={self._cfg.preset} "
             f"voxel={self._cfg.voxel_size:g} m sensor={self._cfg.sensor_model} pairing={values['pairing']} "
@@ -385,14 +394,30 @@ class RegisterNode(Node):
             values[c.name] = c.value
         return values
 
-    def _make_pipeline(self, cfg):
-        from deep_pe_ros.pipeline import Pipeline
-
+    def _make_pipeline(self, cfg, startup: Optional[Phases] = None):
+        """A warmed-up Pipeline; at start-up (``startup`` given) its imports, evaluator and warm-up
+        are timed as phases of their own.
+        """
         try:
-            return Pipeline(cfg)
+            if startup is not None:
+                import torch  # noqa: F401 - timed here: the largest single piece of start-up
+
+                startup.mark("import torch")
+                import open3d  # noqa: F401
+
+                startup.mark("import open3d")
+            from deep_pe_ros.pipeline import Pipeline
+
+            if startup is not None:
+                startup.mark("import library")
+            pipe = Pipeline(cfg)
         except (ConfigError, RuntimeError, OSError, ValueError, ImportError) as e:
             msg = str(e).strip().splitlines()[0] if str(e).strip() else type(e).__name__
             raise StartupError(f"cannot create pipeline ({cfg.evaluator}): {msg}") from None
+        if startup is not None:
+            for name, seconds in pipe.startup_s.items():
+                startup.add(name, seconds)
+        return pipe
 
     def _expand_preset(self, changes: List[Parameter]) -> List[Parameter]:
         """Setting ``config`` also resets the preset-derived parameters (unless set alongside)."""
@@ -766,14 +791,16 @@ def main(args: Optional[List[str]] = None) -> int:
         print(f"{NODE_NAME}: unexpected argument(s) {' '.join(user)}\n\n{usage()}", file=sys.stderr)
         return 2
 
+    startup = Phases(first="python + rclpy imports")
     import rclpy
     from rclpy.executors import ExternalShutdownException
 
     rclpy.init(args=argv)
+    startup.mark("rclpy.init")
     node = None
     try:
         try:
-            node = RegisterNode()
+            node = RegisterNode(startup)
         except Exception as err:  # one readable line instead of a traceback
             text = str(err).strip().splitlines()[0] if str(err).strip() else type(err).__name__
             print(f"{NODE_NAME}: cannot start: {text}", file=sys.stderr)
