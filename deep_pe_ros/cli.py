@@ -12,7 +12,6 @@ import json
 import os
 import shlex
 import sys
-import time
 from dataclasses import dataclass
 from pathlib import Path
 from typing import List, Optional
@@ -216,11 +215,10 @@ def _run_register(args) -> int:
     multi = len(jobs) > 1
     for i, job in enumerate(jobs):
         if i:
-            t0 = time.perf_counter()
             src, tgt = load(job.src), load(job.tgt)
-            prof.add(f"pair {i + 1} files", time.perf_counter() - t0)
         res = pipe.register(src, tgt)
-        prof.add(f"pair {i + 1} register" if multi else "register", res.timings_ms["total"] / 1e3)
+        if not multi:
+            prof.add("register", res.timings_ms["total"] / 1e3)
         out = _result_dict(res)
         gt = gts.get(job.gt)
         if gt is not None:
@@ -235,7 +233,7 @@ def _run_register(args) -> int:
             if multi:
                 print(("\n" if i else "") + f"pair {i + 1}/{len(jobs)}: {job.src} -> {job.tgt}")
             _print_result(res, out, gt is not None)
-        prof.mark(f"pair {i + 1} output" if multi else "output")
+        prof.mark(f"pair {i + 1} (files, register, output)" if multi else "output")
     if args.profile_startup:
         print(prof.table("deep-pe register, seconds since process start (exit not included)"), file=sys.stderr)
     return 0
