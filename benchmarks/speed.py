@@ -1,4 +1,5 @@
-"""Per-stage timings quoted in the README, measured through `deep-pe register --json` (startup excluded).
+"""Per-stage timings quoted in the README, measured through `deep-pe register --json --warmup` (start-up
+and first-call costs excluded: `--warmup` registers the node's small warm-up pair first).
 
 Run from the repo root: `.venv/bin/python benchmarks/speed.py [REAL_PAIR.npz] [INDOOR_TEST_PAIR.npz]`.
 Each configuration runs REPEATS times in a fresh process; the median of each stage is printed.
@@ -33,7 +34,7 @@ def run(label, src, tgt, gt, *args):
     rows = []
     for _ in range(REPEATS):
         out = subprocess.run([str(REPO / ".venv/bin/deep-pe"), "register", str(src), str(tgt), "--gt", str(gt),
-                              "--json", *args], capture_output=True, text=True, check=True).stdout
+                              "--json", "--warmup", *args], capture_output=True, text=True, check=True).stdout
         rows.append(json.loads(out))
     keys = rows[0]["timings_ms"].keys()
     med = {k: float(np.median([r["timings_ms"][k] for r in rows])) for k in keys}

@@ -105,6 +105,9 @@ def _add_register(sub) -> None:
     p.add_argument("--json", action="store_true", help="print one JSON object (one a line for several pairs)")
     p.add_argument("--profile-startup", action="store_true",
                    help="print where the time went (interpreter, imports, weights, each pair) to stderr")
+    p.add_argument("--warmup", action="store_true",
+                   help="first register the node's small synthetic warm-up pair, so that timings_ms are "
+                   "steady-state stage times (benchmarks); a one-shot call gains nothing from it")
     p.set_defaults(func=_run_register)
 
 
@@ -212,6 +215,9 @@ def _run_register(args) -> int:
     prof.mark("import library")
     pipe = Pipeline(cfg, warmup=False)      # one-shot: first-call costs land in the one real pair
     prof.mark("evaluator")
+    if args.warmup:
+        pipe.warmup()
+        prof.mark("warm-up")
     multi = len(jobs) > 1
     for i, job in enumerate(jobs):
         if i:

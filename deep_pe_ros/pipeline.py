@@ -23,7 +23,7 @@ from .evaluators import Evaluator, PairContext, correspondence_count, get_evalua
 from .structures import Candidates, Cloud, Features, Result
 
 CloudLike = Union[Cloud, np.ndarray]
-WARMUP_POINTS = 3000          # points per cloud of Pipeline.warmup's synthetic pair
+WARMUP_POINTS = 300           # per cloud of the warm-up pair: ~200 correspondences, ~40 candidates
 
 
 def _as_cloud(c: CloudLike, what: str) -> Cloud:

@@ -110,9 +110,10 @@ def test_many_pairs_in_one_process_equal_one_call_each(pair_files, capsys):
         one = json.loads(capsys.readouterr().out)
         assert _comparable(got) == _comparable(one), argv
     assert many[0]["success"] is True and "rre_deg" not in many[1]
-    # The same pairs as positional SRC TGT SRC TGT: the same results again.
+    # The same pairs as positional SRC TGT SRC TGT, after the warm-up pair: the same results again (the
+    # warm-up leaves nothing behind that changes a registration).
     proc = _run("register", d / "src_half.npy", d / "tgt.npz", f"{d / 'pair.npz'}:tgt", f"{d / 'pair.npz'}:src",
-                "--json")
+                "--json", "--warmup")
     assert proc.returncode == 0, proc.stderr
     assert [_comparable(json.loads(x)) for x in proc.stdout.splitlines()] == [_comparable(m) for m in many[1:]]
 
