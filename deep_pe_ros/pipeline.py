@@ -180,7 +180,7 @@ class Pipeline:
 
     def warmup(self, points: int = WARMUP_POINTS) -> Optional[Result]:
         """Register a small synthetic pair once so the first-call costs of torch, Open3D and scipy
-        (~1–2 s: lazy imports, kernel and thread-pool set-up) land at start-up, not on the first real pair.
+        (scipy's import, first kernels, thread pools) land at start-up, not on the first real pair.
 
         It only has to reach every stage once (features, matching, SC2-PCR, the evaluator and its trust
         head, refinement, visibility), not to be big: ``points`` per cloud give a few dozen candidates.

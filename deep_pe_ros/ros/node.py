@@ -357,7 +357,6 @@ class RegisterNode(Node):
         self.add_on_set_parameters_callback(self._validate_parameters)
         self.add_post_set_parameters_callback(self._apply_parameters)
         startup.mark("topics")
-        self.startup = startup
         self.get_logger().info(f"start-up {startup.summary()}")
         self.get_logger().info(
             f"ready: evaluator={self._cfg.evaluator} config={self._cfg.preset} "
