@@ -11,15 +11,17 @@ README use. Both are ``deep-pe`` subcommands (``replay``, ``make-bag``); see doc
 from __future__ import annotations
 
 import csv
+import functools
 import json
+import sys
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Dict, List, Optional, Sequence, Tuple, Union
+from typing import Dict, Iterator, List, Optional, Sequence, Tuple, Union
 
 import numpy as np
 
-from . import bags
+from . import bags, parallel
 from .bags import BagError, BagReader, IndexedPoses, PoseTrack, format_stamp
 from .config import EVALUATORS, PRESETS, Config, preset
 from .metrics import pose_errors, thresholds_for
@@ -28,6 +30,7 @@ TARGET_MODES = ("previous", "keyframe-every")
 STAGES = ("features", "matching", "sc2pcr", "evaluation", "refine", "total")
 START_NS = 1_700_000_000 * 1_000_000_000   # stamp of a demo bag's first scan
 PathLike = Union[str, Path]
+EXIT_ERROR = 2                             # a bag that could not be (fully) replayed
 
 
 def confidence_proxy(res) -> float:
@@ -341,6 +344,12 @@ def format_summary(s: dict) -> str:
     if lat["p50"] is not None:
         lines.append(f"latency (registration) p50 {lat['p50']:.0f} ms   p90 {lat['p90']:.0f} ms   "
                      f"max {lat['max']:.0f} ms")
+    eng = s.get("engine") or {}
+    if eng.get("engine") == "ray":
+        lines.append(f"ran on Ray: {eng['workers']} worker(s) on {eng['nodes']} node(s)"
+                     + (f", {eng['retries']} pair(s) retried after a worker died" if eng.get("retries") else ""))
+    if s.get("resumed_pairs"):
+        lines.append(f"resumed: {s['resumed_pairs']} pairs kept from the earlier run into this folder")
     plots = ", errors.png, confidence.png" if s.get("plots") else ""
     lines.append(f"wrote {s['out']}/pairs.csv, summary.json{plots}")
     return "\n".join(lines)
@@ -432,21 +441,63 @@ def _hold(done: int) -> None:
             time.sleep(0.05)
 
 
-def replay(bag: PathLike, out: PathLike, source_topic: str, target_topic: Optional[str] = None,
-           target_mode: str = "previous", keyframe_every: int = 1, min_distance: Optional[float] = None,
-           max_dt: Optional[float] = None, gt_topic: Optional[str] = None, gt_poses: Optional[PathLike] = None,
-           gt_format: str = "auto", gt_frame: Optional[str] = None, config: Optional[Config] = None,
-           limit: Optional[int] = None, progress: Optional[bool] = None, plots: bool = True,
-           echo: bool = False) -> dict:
-    """Replay ``bag`` into ``out``; returns the summary (also written to ``out/summary.json``).
+@dataclass
+class ReplayPlan:
+    """One bag's replay after pass 1: which clouds pair up, their ground truth, and what a rerun reuses."""
 
-    Raises ValueError (one line) for unusable input. Ctrl-C stops early: the rows written so far stay,
-    the summary and plots of those pairs are written, and the result has ``interrupted: true``.
-    ``progress`` None shows a tqdm bar only on a terminal.
+    bag: Path
+    out: Path
+    source_topic: str
+    target_topic: Optional[str]
+    pairs: List[Tuple[int, int]]
+    src_refs: List[CloudRef]
+    tgt_refs: List[CloudRef]
+    P_src: np.ndarray
+    P_tgt: np.ndarray
+    info: dict
+    cfg: Config
+    plots: bool = True
+    reused: List[List[str]] = field(default_factory=list)   # pairs.csv rows of an interrupted run, kept
+
+    @property
+    def t0_ns(self) -> int:
+        return self.src_refs[self.pairs[0][0]].stamp_ns if self.pairs else 0
+
+
+def _signature(d: dict) -> str:
+    import hashlib
+
+    return hashlib.sha1(json.dumps(d, sort_keys=True, default=str).encode()).hexdigest()[:12]
+
+
+def _reusable_rows(out: Path, signature: str, pairs: List[Tuple[int, int]]) -> List[List[str]]:
+    """Rows of out/pairs.csv that a rerun with the same options keeps: the written prefix of its pairs."""
+    try:
+        old = json.loads((out / "summary.json").read_text())
+        with open(out / "pairs.csv", newline="") as fh:
+            rows = list(csv.reader(fh))
+    except (OSError, ValueError):
+        return []
+    if old.get("signature") != signature or not rows or tuple(rows[0]) != tuple(CSV_FIELDS):
+        return []
+    keep = []
+    for k, row in enumerate(rows[1:]):
+        if (k >= len(pairs) or len(row) != len(CSV_FIELDS)
+                or (row[0], row[1], row[2]) != (str(k), str(pairs[k][0]), str(pairs[k][1]))):
+            break
+        keep.append(row)
+    return keep
+
+
+def plan_replay(bag: PathLike, out: PathLike, source_topic: str, target_topic: Optional[str] = None,
+                target_mode: str = "previous", keyframe_every: int = 1, min_distance: Optional[float] = None,
+                max_dt: Optional[float] = None, gt_topic: Optional[str] = None, gt_poses: Optional[PathLike] = None,
+                gt_format: str = "auto", gt_frame: Optional[str] = None, config: Optional[Config] = None,
+                limit: Optional[int] = None, plots: bool = True, resume: bool = True) -> ReplayPlan:
+    """Check the options and read the bag's plan (pass 1); ValueError (one line) for unusable input.
+
+    ``resume``: rows of an earlier, interrupted run into the same ``out`` with the same options are kept.
     """
-    from tqdm import tqdm
-
-    t_start = time.perf_counter()
     cfg = (config or preset("indoor")).validate()
     if target_topic is not None and target_topic == source_topic:
         raise ValueError(f"target-topic: same as source-topic {source_topic} (omit it for single-topic replay)")
@@ -475,115 +526,253 @@ def replay(bag: PathLike, out: PathLike, source_topic: str, target_topic: Option
             reader.require(target_topic, [bags.CLOUD_TYPE], "target topic")
         gt_type = reader.require(gt_topic, bags.POSE_TYPES, "ground-truth topic") if gt_topic else None
         refs, pose_msgs = _read_plan(reader, source_topic, target_topic, gt_topic)
-        src_refs = refs[source_topic]
-        tgt_refs = refs[target_topic] if target_topic else src_refs
-        if not src_refs:
-            raise ValueError(f"{bag}: source topic {source_topic} has no messages")
-        gt: Union[PoseTrack, IndexedPoses, None] = gt_file
-        if gt_topic:
-            gt = bags.poses_from_messages((m, gt_type) for m in pose_msgs)
-        world = gt_frame or (gt.frame if isinstance(gt, PoseTrack) else "")
-        by_index = isinstance(gt, IndexedPoses)
-        if by_index and len(gt) < len(src_refs):
-            raise ValueError(f"gt-poses: {gt_poses} has {len(gt)} poses but {source_topic} has {len(src_refs)} "
-                             "clouds (KITTI rows are one per scan)")
-        P_src = _gt_for(src_refs, gt, world, by_index)
-        P_tgt = _gt_for(tgt_refs, gt, world, by_index) if target_topic else P_src
-        if target_topic:
-            pairs, unpaired = plan_two_topic(src_refs, tgt_refs, None if max_dt is None else int(max_dt * 1e9))
-            pairing = "nearest stamp"
-        else:
-            pairs = plan_single(src_refs, target_mode, keyframe_every, min_distance, P_src[:, :3, 3])
-            unpaired = 0
-            pairing = (f"min-distance {min_distance:g} m" if min_distance is not None else
-                       target_mode + (f" {keyframe_every}" if target_mode == "keyframe-every" else ""))
-        planned = len(pairs)
-        if limit is not None:
-            pairs = pairs[:limit]
+    src_refs = refs[source_topic]
+    tgt_refs = refs[target_topic] if target_topic else src_refs
+    if not src_refs:
+        raise ValueError(f"{bag}: source topic {source_topic} has no messages")
+    gt: Union[PoseTrack, IndexedPoses, None] = gt_file
+    if gt_topic:
+        gt = bags.poses_from_messages((m, gt_type) for m in pose_msgs)
+    world = gt_frame or (gt.frame if isinstance(gt, PoseTrack) else "")
+    by_index = isinstance(gt, IndexedPoses)
+    if by_index and len(gt) < len(src_refs):
+        raise ValueError(f"gt-poses: {gt_poses} has {len(gt)} poses but {source_topic} has {len(src_refs)} "
+                         "clouds (KITTI rows are one per scan)")
+    P_src = _gt_for(src_refs, gt, world, by_index)
+    P_tgt = _gt_for(tgt_refs, gt, world, by_index) if target_topic else P_src
+    if target_topic:
+        pairs, unpaired = plan_two_topic(src_refs, tgt_refs, None if max_dt is None else int(max_dt * 1e9))
+        pairing = "nearest stamp"
+    else:
+        pairs = plan_single(src_refs, target_mode, keyframe_every, min_distance, P_src[:, :3, 3])
+        unpaired = 0
+        pairing = (f"min-distance {min_distance:g} m" if min_distance is not None else
+                   target_mode + (f" {keyframe_every}" if target_mode == "keyframe-every" else ""))
+    planned = len(pairs)
+    if limit is not None:
+        pairs = pairs[:limit]
 
-        out = Path(out)
-        if out.exists() and not out.is_dir():
-            raise ValueError(f"out: {out} exists and is not a directory")
-        out.mkdir(parents=True, exist_ok=True)
-        th = thresholds_for(cfg.preset, cfg.voxel_size)
-        info = {"bag": str(bag), "out": str(out), "source_topic": source_topic, "target_topic": target_topic,
-                "pairing": pairing, "gt": gt_topic or (str(gt_poses) if gt_poses else None),
-                "gt_frame": world or None, "config": cfg.preset, "evaluator": cfg.evaluator,
-                "voxel_size": cfg.voxel_size, "lambda": cfg.lambda_,
-                "thresholds": {"rre_deg": th.rre_deg, "rte_m": th.rte_m},
-                "source_clouds": len(src_refs), "target_clouds": len(tgt_refs) if target_topic else None,
-                "clouds_without_gt": (int((~np.isfinite(P_src).all(axis=(1, 2))).sum())
-                                      + (int((~np.isfinite(P_tgt).all(axis=(1, 2))).sum()) if target_topic else 0))
-                if gt is not None else None,
-                "pairs_planned": planned, "clouds_unpaired": unpaired, "interrupted": False, "error": None,
-                "plots": plots}
-        from .pipeline import Pipeline
+    out = Path(out)
+    if out.exists() and not out.is_dir():
+        raise ValueError(f"out: {out} exists and is not a directory")
+    th = thresholds_for(cfg.preset, cfg.voxel_size)
+    info = {"bag": str(bag), "out": str(out), "source_topic": source_topic, "target_topic": target_topic,
+            "pairing": pairing, "gt": gt_topic or (str(gt_poses) if gt_poses else None),
+            "gt_frame": world or None, "config": cfg.preset, "evaluator": cfg.evaluator,
+            "voxel_size": cfg.voxel_size, "lambda": cfg.lambda_,
+            "thresholds": {"rre_deg": th.rre_deg, "rte_m": th.rte_m},
+            "source_clouds": len(src_refs), "target_clouds": len(tgt_refs) if target_topic else None,
+            "clouds_without_gt": (int((~np.isfinite(P_src).all(axis=(1, 2))).sum())
+                                  + (int((~np.isfinite(P_tgt).all(axis=(1, 2))).sum()) if target_topic else 0))
+            if gt is not None else None,
+            "pairs_planned": planned, "clouds_unpaired": unpaired, "interrupted": False, "error": None,
+            "plots": plots}
+    # What the rows depend on (not the output options, not --limit: a longer run extends a shorter one).
+    info["signature"] = _signature({k: info[k] for k in ("bag", "source_topic", "target_topic", "pairing", "gt",
+                                                         "gt_frame")}
+                                   | {"max_dt": max_dt, "config": cfg.to_dict()})
+    plan = ReplayPlan(Path(bag), out, source_topic, target_topic, pairs, src_refs, tgt_refs, P_src, P_tgt, info,
+                      cfg, plots)
+    if resume:
+        plan.reused = _reusable_rows(out, info["signature"], pairs)
+    return plan
 
-        pipe = Pipeline(cfg)
-        st = _Stats()
-        # Reference counts: a decoded cloud is kept until the last pair that needs it has run.
-        need: Dict[Tuple[str, int], int] = {}
-        for s_i, t_i in pairs:
-            for key in (("s", s_i), ("t" if target_topic else "s", t_i)):
-                need[key] = need.get(key, 0) + 1
-        cache: Dict[Tuple[str, int], Tuple[Optional[np.ndarray], str]] = {}
-        t0_ns = src_refs[pairs[0][0]].stamp_ns if pairs else 0
-        bar = tqdm(total=len(pairs), desc="replay", unit="pair", disable=(not progress) if progress is not None
-                   else None, leave=False)
-        next_pair = 0
-        error: Optional[str] = None
-        with open(out / "pairs.csv", "w", newline="") as fh:
-            writer = csv.writer(fh)
-            writer.writerow(CSV_FIELDS)
-            fh.flush()
+
+def _jobs(plan: ReplayPlan, tag: str) -> Iterator[Tuple[str, tuple]]:
+    """Pass 2: (key, job) for every pair not yet done, in pair order, as soon as both clouds are decoded.
+
+    A decoded cloud is kept until the last pair that needs it has been handed out.
+    """
+    start = len(plan.reused)
+    two = bool(plan.target_topic)
+    need: Dict[Tuple[str, int], int] = {}
+    for s_i, t_i in plan.pairs[start:]:
+        for key in (("s", s_i), ("t" if two else "s", t_i)):
+            need[key] = need.get(key, 0) + 1
+    if not need:
+        return
+    cache: Dict[Tuple[str, int], Tuple[Optional[np.ndarray], str]] = {}
+    k = start
+    with BagReader(plan.bag) as reader:
+        counters = {plan.source_topic: 0, plan.target_topic: 0}
+        topics = [plan.source_topic] + ([plan.target_topic] if two else [])
+        for topic, _log, msgtype, raw in reader.raw(topics):
+            idx = counters[topic]
+            counters[topic] += 1
+            key = ("t", idx) if two and topic == plan.target_topic else ("s", idx)
+            if need.get(key, 0) <= 0:
+                continue
+            cache[key] = _decode(raw, msgtype, topic, idx)
+            while k < len(plan.pairs):
+                s_i, t_i = plan.pairs[k]
+                ks, kt = ("s", s_i), ("t" if two else "s", t_i)
+                if ks not in cache or kt not in cache:
+                    break
+                yield f"{tag}#{k}", (k, plan.src_refs[s_i], plan.tgt_refs[t_i], cache[ks], cache[kt],
+                                     plan.P_src[s_i], plan.P_tgt[t_i])
+                k += 1
+                for c in (ks, kt):
+                    need[c] -= 1
+                    if need[c] <= 0:
+                        cache.pop(c, None)
+            if k >= len(plan.pairs):
+                return
+
+
+def _make_pipeline(cfg: Config):
+    from .pipeline import Pipeline
+
+    return Pipeline(cfg)
+
+
+def _replay_task(pipe, job: tuple) -> list:
+    """One pair on a worker: the pairs.csv row."""
+    return _register(pipe, pipe.config, *job)
+
+
+class _BagRun:
+    """The driver's side of one bag: writes pairs.csv in pair order as rows arrive, then the summary."""
+
+    def __init__(self, plan: ReplayPlan, bar, echo: bool):
+        self.plan, self.bar, self.echo = plan, bar, echo
+        self.st = _Stats()
+        self.waiting: Dict[int, list] = {}
+        self.next = 0
+        self.submitted = 0
+        self.jobs_done = False       # pass 2 handed out every job it will
+        self.error: Optional[str] = None
+        self.summary: Optional[dict] = None
+        self.t_start = time.perf_counter()
+        plan.out.mkdir(parents=True, exist_ok=True)
+        self.fh = open(plan.out / "pairs.csv", "w", newline="")
+        self.writer = csv.writer(self.fh)
+        self.writer.writerow(CSV_FIELDS)
+        for row in plan.reused:
+            self._write(row, hold=False)
+        self.fh.flush()
+
+    def _write(self, row: list, hold: bool = True) -> None:
+        self.writer.writerow(row)
+        self.fh.flush()
+        self.st.add(*_row_stats(row, self.plan.t0_ns))   # from the text on disk: summary and CSV agree
+        self.next += 1
+        if hold:
+            self.bar.update(1)
+            if self.echo:
+                self.bar.write(_echo(row))
+            _hold(self.next)
+
+    def add(self, k: int, row: list) -> None:
+        self.waiting[k] = row
+        while self.next in self.waiting:
+            self._write(self.waiting.pop(self.next))
+
+    @property
+    def complete(self) -> bool:
+        return self.jobs_done and self.next >= len(self.plan.reused) + self.submitted
+
+    def finish(self, interrupted: bool = False, engine: Optional[dict] = None) -> dict:
+        if self.summary is None:
+            self.fh.close()
+            info = dict(self.plan.info, interrupted=interrupted, error=self.error,
+                        resumed_pairs=len(self.plan.reused), engine=engine,
+                        wall_s=round(time.perf_counter() - self.t_start, 2))
+            self.summary = summarize(self.st, info)
+            if self.plan.plots:
+                _plots(self.plan.out, self.st, self.summary)
+            (self.plan.out / "summary.json").write_text(json.dumps(self.summary, indent=1) + "\n")
+        return self.summary
+
+
+def _row_stats(row: list, t0_ns: int) -> tuple:
+    """The _Stats.add arguments of a pairs.csv row, parsed from its text."""
+    d = dict(zip(CSV_FIELDS, (str(v) for v in row)))
+
+    def f(key):
+        return float(d[key]) if d[key] != "" else float("nan")
+
+    timings = {s: float(d[f"time_{s}_ms"]) for s in STAGES if d[f"time_{s}_ms"] != ""}
+    return ((bags.parse_stamp(d["source_stamp"]) - t0_ns) * 1e-9, f("confidence"), bool(int(d["failed"])),
+            f("rre_deg"), f("rte_m"), f("success"), timings)
+
+
+def run_replays(plans: Sequence[ReplayPlan], engine=None, progress: Optional[bool] = None,
+                echo: bool = False) -> List[dict]:
+    """Register every planned pair of every bag (serially, or on ``engine``'s Ray workers); one summary a bag.
+
+    Rows are written by this process only, each bag's in pair order, so pairs.csv is the same whichever
+    engine ran it and an interrupted run keeps a prefix that a rerun resumes from. Ctrl-C stops early: the
+    rows written so far stay and every unfinished bag gets its summary with ``interrupted: true``. A bag
+    that turns out corrupt in pass 2 keeps its rows and gets ``error``; the other bags go on.
+    """
+    from tqdm import tqdm
+
+    from .parallel import Engine, TaskError
+
+    if len({json.dumps(p.cfg.to_dict(), sort_keys=True) for p in plans}) > 1:
+        raise ValueError("replay: the bags of one run share one configuration")
+    if engine is None:
+        engine = Engine(functools.partial(_make_pipeline, plans[0].cfg if plans else None), _replay_task)
+    total = sum(len(p.pairs) for p in plans)
+    bar = tqdm(total=total, initial=sum(len(p.reused) for p in plans), desc="replay", unit="pair",
+               disable=(not progress) if progress is not None else None, leave=False)
+    runs: List[_BagRun] = []
+
+    def jobs():
+        for i, run in enumerate(runs):
             try:
-                counters = {source_topic: 0, target_topic: 0}
-                topics = [source_topic] + ([target_topic] if target_topic else [])
-                for topic, _log, _type, raw in (reader.raw(topics) if pairs else ()):
-                    idx = counters[topic]
-                    counters[topic] += 1
-                    keys = [("s", idx)] if topic == source_topic else []
-                    if target_topic and topic == target_topic:
-                        keys = [("t", idx)]
-                    keys = [k for k in keys if need.get(k, 0) > 0]
-                    if not keys:
-                        continue
-                    cache[keys[0]] = _decode(raw, _type, topic, idx)
-                    while next_pair < len(pairs):
-                        s_i, t_i = pairs[next_pair]
-                        ks, kt = ("s", s_i), ("t" if target_topic else "s", t_i)
-                        if ks not in cache or kt not in cache:
-                            break
-                        row, rec = _register(pipe, cfg, next_pair, src_refs[s_i], tgt_refs[t_i], cache[ks],
-                                             cache[kt], P_src[s_i], P_tgt[t_i], t0_ns)
-                        writer.writerow(row)
-                        fh.flush()
-                        st.add(*rec)          # after the row is on disk: summary and CSV always agree
-                        bar.update(1)
-                        if echo:
-                            bar.write(_echo(row))
-                        next_pair += 1
-                        _hold(next_pair)
-                        for k in (ks, kt):
-                            need[k] -= 1
-                            if need[k] <= 0:
-                                cache.pop(k, None)
-                    if next_pair >= len(pairs):
-                        break
-            except KeyboardInterrupt:
-                info["interrupted"] = True
+                for key, job in _jobs(run.plan, str(i)):
+                    run.submitted += 1
+                    yield key, job
             except BagError as exc:
-                error = str(exc)
-            finally:
-                bar.close()
-        info["error"] = error
-        info["wall_s"] = round(time.perf_counter() - t_start, 2)
-        summary = summarize(st, info)
-        if plots:
-            _plots(out, st, summary)
-        (out / "summary.json").write_text(json.dumps(summary, indent=1) + "\n")
-    if error:
-        raise ValueError(error + f" (partial results of {summary['pairs']} pairs in {out})")
+                run.error = str(exc)
+            run.jobs_done = True
+
+    interrupted = False
+    try:
+        with engine:
+            runs += [_BagRun(p, bar, echo) for p in plans]   # after the engine started: nothing truncated before
+            for key, row in engine.imap(jobs()):
+                i, k = (int(v) for v in key.split("#"))
+                run = runs[i]
+                run.add(k, _error_row(run.plan, k, row.message) if isinstance(row, TaskError) else row)
+                for r in runs:
+                    if r.complete:
+                        r.finish(engine=engine.info())
+    except KeyboardInterrupt:
+        interrupted = True
+    finally:
+        bar.close()
+        if len(runs) < len(plans) and interrupted:
+            runs = [_BagRun(p, bar, echo) for p in plans]
+        summaries = [r.finish(interrupted=interrupted or not r.complete, engine=engine.info()) for r in runs]
+    return summaries
+
+
+def _error_row(plan: ReplayPlan, k: int, message: str) -> list:
+    """The row of a pair whose registration raised: failed, identity, the error as its reason."""
+    s_i, t_i = plan.pairs[k]
+    return _register(None, plan.cfg, k, plan.src_refs[s_i], plan.tgt_refs[t_i], (None, f"error: {message}"),
+                     (None, ""), plan.P_src[s_i], plan.P_tgt[t_i])
+
+
+def replay(bag: PathLike, out: PathLike, source_topic: str, target_topic: Optional[str] = None,
+           target_mode: str = "previous", keyframe_every: int = 1, min_distance: Optional[float] = None,
+           max_dt: Optional[float] = None, gt_topic: Optional[str] = None, gt_poses: Optional[PathLike] = None,
+           gt_format: str = "auto", gt_frame: Optional[str] = None, config: Optional[Config] = None,
+           limit: Optional[int] = None, progress: Optional[bool] = None, plots: bool = True,
+           echo: bool = False, engine=None) -> dict:
+    """Replay ``bag`` into ``out``; returns the summary (also written to ``out/summary.json``).
+
+    Raises ValueError (one line) for unusable input. Ctrl-C stops early: the rows written so far stay,
+    the summary and plots of those pairs are written, and the result has ``interrupted: true``; a rerun
+    with the same options resumes after them. ``progress`` None shows a tqdm bar only on a terminal.
+    """
+    plan = plan_replay(bag, out, source_topic, target_topic, target_mode, keyframe_every, min_distance, max_dt,
+                       gt_topic, gt_poses, gt_format, gt_frame, config, limit, plots)
+    (summary,) = run_replays([plan], engine, progress, echo)
+    if summary["error"]:
+        raise ValueError(summary["error"] + f" (partial results of {summary['pairs']} pairs in {out})")
     return summary
 
 
@@ -598,8 +787,8 @@ def _decode(raw, msgtype: str, topic: str, idx: int) -> Tuple[Optional[np.ndarra
         raise BagError(f"cannot decode {topic} message {idx} ({type(exc).__name__}: {exc})") from None
 
 
-def _register(pipe, cfg: Config, k: int, sref: CloudRef, tref: CloudRef, s, t, P_s, P_t, t0_ns: int):
-    """Register one pair and score it; returns (CSV row, the _Stats.add arguments)."""
+def _register(pipe, cfg: Config, k: int, sref: CloudRef, tref: CloudRef, s, t, P_s, P_t) -> list:
+    """Register one pair and score it; returns its pairs.csv row."""
     from .structures import Cloud
 
     (src_pts, src_err), (tgt_pts, tgt_err) = s, t
@@ -622,8 +811,6 @@ def _register(pipe, cfg: Config, k: int, sref: CloudRef, tref: CloudRef, s, t, P
         rre, rte = (float(v) for v in pose_errors(T, T_gt))
         th = thresholds_for(cfg.preset, cfg.voxel_size)
         success = float(rre < th.rre_deg and rte < th.rte_m)
-    rec = ((sref.stamp_ns - t0_ns) * 1e-9, conf, failed, rre, rte, success, dict(timings))
-
     def num(v, fmt="{:.6g}"):
         return "" if v is None or (isinstance(v, float) and not np.isfinite(v)) else fmt.format(v)
 
@@ -632,7 +819,7 @@ def _register(pipe, cfg: Config, k: int, sref: CloudRef, tref: CloudRef, s, t, P
            + [f"{conf:.6f}", int(failed), reason, n_corr, n_cand]
            + [num(timings.get(s_), "{:.2f}") for s_ in STAGES]
            + [num(rre), num(rte), "" if not np.isfinite(success) else int(success)])
-    return row, rec
+    return row
 
 
 def _echo(row: list) -> str:
@@ -663,10 +850,12 @@ def read_pairs_csv(path: PathLike) -> List[dict]:
 # ============================================================================================= CLI
 def add_cli_replay(sub) -> None:
     """``deep-pe replay``."""
-    p = sub.add_parser("replay", help="replay a rosbag2 bag through the registration",
+    p = sub.add_parser("replay", help="replay rosbag2 bags through the registration",
                        description="Register the clouds of a rosbag2 bag (MCAP or sqlite3) pair by pair and score "
-                       "them against ground truth. Writes OUT/pairs.csv, summary.json, errors.png, confidence.png.")
-    p.add_argument("bag", nargs="?", help="bag directory (or its .mcap / .db3 file)")
+                       "them against ground truth. Writes OUT/pairs.csv, summary.json, errors.png, confidence.png; "
+                       "with several bags (or a folder of bags) one such folder per bag, OUT/BAG/, and OUT/fleet.json. "
+                       "A rerun with the same options resumes after the pairs already written.")
+    p.add_argument("bag", nargs="*", help="bag directories (or .mcap / .db3 files), or folders holding bags")
     p.add_argument("--source-topic", required=True, help="PointCloud2 topic of the source clouds")
     p.add_argument("--target-topic", help="PointCloud2 topic of the targets (paired by nearest stamp); "
                    "without it each source is registered against an earlier cloud of its own topic")
@@ -695,6 +884,7 @@ def add_cli_replay(sub) -> None:
     p.add_argument("--progress", dest="progress", action="store_true", default=None, help="force the progress bar")
     p.add_argument("--no-progress", dest="progress", action="store_false", help="no progress bar")
     p.add_argument("--verbose", action="store_true", help="print one line per pair")
+    parallel.add_cli_args(p)
     p.set_defaults(func=run_cli_replay)
 
 
@@ -717,28 +907,100 @@ def _target_mode(values: Optional[List[str]]) -> Tuple[str, int]:
     raise ValueError(f"target-mode: expected 'previous' or 'keyframe-every N', got {' '.join(values)!r}")
 
 
+def find_bags(paths: Sequence[PathLike]) -> List[Path]:
+    """The bags named: a bag directory (metadata.yaml) or file (.mcap, .db3) as is; a folder of bags expands
+    to the bags directly inside it, sorted. Anything else is kept, for the reader to reject in one line.
+    """
+    found: List[Path] = []
+    for p in map(Path, paths):
+        if p.is_dir() and not (p / "metadata.yaml").exists():
+            inside = sorted(c for c in p.iterdir() if (c.is_dir() and (c / "metadata.yaml").exists())
+                            or (c.is_file() and c.suffix in (".mcap", ".db3")))
+            if inside:
+                found += inside
+                continue
+        found.append(p)
+    return found
+
+
+def _fleet_outs(out: Path, bag_paths: List[Path]) -> List[Path]:
+    """OUT/NAME per bag (the bag's directory name or file stem; -2, -3 … where names repeat)."""
+    outs, seen = [], {}
+    for b in bag_paths:
+        name = b.stem if b.is_file() else b.name
+        seen[name] = seen.get(name, 0) + 1
+        outs.append(out / (name if seen[name] == 1 else f"{name}-{seen[name]}"))
+    return outs
+
+
+def fleet_summary(summaries: List[dict]) -> dict:
+    """Totals over the bags of one run (registration recall over every pair with ground truth)."""
+    with_gt = sum(s["pairs_with_gt"] for s in summaries)
+    ok = sum(s["successes"] for s in summaries)
+    return {"bags": len(summaries), "pairs": sum(s["pairs"] for s in summaries), "pairs_with_gt": with_gt,
+            "successes": ok, "registration_recall": round(ok / with_gt, 4) if with_gt else None,
+            "flagged_failed": sum(s["flagged_failed"] for s in summaries),
+            "bags_with_error": [s["bag"] for s in summaries if s.get("error")],
+            "interrupted": any(s.get("interrupted") for s in summaries),
+            "engine": summaries[0].get("engine") if summaries else None,
+            "per_bag": [{k: s.get(k) for k in ("bag", "out", "pairs", "successes", "pairs_with_gt",
+                                                "registration_recall", "flagged_failed", "interrupted", "error")}
+                        for s in summaries]}
+
+
 def run_cli_replay(args) -> int:
     values = list(args.target_mode or [])
-    if args.bag is None and values:
+    if not args.bag and values:
         # ``--target-mode keyframe-every 5 BAG``: argparse's "+" swallowed the bag path; take it back.
         n = 2 if values[0].replace("_", "-") == "keyframe-every" else 1
-        if len(values) == n + 1:
-            args.bag = values.pop()
+        if len(values) > n:
+            args.bag = values[n:]
+            del values[n:]
     mode, every = _target_mode(values)
-    if args.bag is None:
-        raise ValueError("replay: give the BAG to replay (a rosbag2 directory, .mcap or .db3)")
+    if not args.bag:
+        raise ValueError("replay: give the BAG to replay (a rosbag2 directory, .mcap or .db3, or a folder of bags)")
     if args.target_mode and args.target_topic:
         raise ValueError("target-mode: applies to single-topic replay; with --target-topic pairs are by stamp")
     if args.target_mode and args.min_distance is not None:
         raise ValueError("target-mode: --min-distance picks the targets itself; give one or the other")
     cfg = preset(args.config, voxel_size=args.voxel_size, evaluator=args.evaluator, lambda_=args.lam,
                  weights=args.weights, calibration=args.calibration, device=args.device)
-    summary = replay(args.bag, args.out, args.source_topic, target_topic=args.target_topic, target_mode=mode,
-                     keyframe_every=every, min_distance=args.min_distance, max_dt=args.max_dt, gt_topic=args.gt_topic,
-                     gt_poses=args.gt_poses, gt_format=args.gt_format, gt_frame=args.gt_frame, config=cfg,
-                     limit=args.limit, progress=args.progress, plots=not args.no_plots, echo=args.verbose)
-    print(format_summary(summary), flush=True)
-    return 130 if summary["interrupted"] else 0
+    bag_paths = find_bags(args.bag)
+    fleet = len(bag_paths) > 1 or len(args.bag) > 1
+    outs = _fleet_outs(Path(args.out), bag_paths) if fleet else [Path(args.out)]
+    plans, failed = [], []
+    for bag, out in zip(bag_paths, outs):
+        try:
+            plans.append(plan_replay(bag, out, args.source_topic, target_topic=args.target_topic,
+                                     target_mode=mode, keyframe_every=every, min_distance=args.min_distance,
+                                     max_dt=args.max_dt, gt_topic=args.gt_topic, gt_poses=args.gt_poses,
+                                     gt_format=args.gt_format, gt_frame=args.gt_frame, config=cfg, limit=args.limit,
+                                     plots=not args.no_plots))
+        except ValueError as exc:
+            if not fleet:
+                raise
+            failed.append({"bag": str(bag), "out": str(out), "pairs": 0, "successes": 0, "pairs_with_gt": 0,
+                           "flagged_failed": 0, "error": str(exc).splitlines()[0]})
+            print(f"replay: skipping {bag}: {failed[-1]['error']}", file=sys.stderr, flush=True)
+    engine = parallel.engine_from_args(args, functools.partial(_make_pipeline, cfg), _replay_task)
+    summaries = run_replays(plans, engine, progress=args.progress, echo=args.verbose) if plans else []
+    for s in summaries:
+        print(format_summary(s), flush=True)
+    if fleet:
+        total = fleet_summary(summaries + failed)
+        Path(args.out).mkdir(parents=True, exist_ok=True)
+        (Path(args.out) / "fleet.json").write_text(json.dumps(total, indent=1) + "\n")
+        rr = "n/a" if total["registration_recall"] is None else f"{100 * total['registration_recall']:.1f} %"
+        print(f"fleet: {total['bags']} bags, {total['pairs']} pairs, registration recall {total['successes']}/"
+              f"{total['pairs_with_gt']} = {rr}, {total['flagged_failed']} flagged failed"
+              + (f", {len(total['bags_with_error'])} bag(s) with errors" if total["bags_with_error"] else "")
+              + f"; wrote {args.out}/fleet.json", flush=True)
+    elif summaries and summaries[0]["error"]:
+        s = summaries[0]
+        raise ValueError(s["error"] + f" (partial results of {s['pairs']} pairs in {args.out})")
+    if any(s.get("interrupted") for s in summaries):
+        return 130
+    return EXIT_ERROR if failed or any(s.get("error") for s in summaries) else 0
 
 
 def add_cli_make_bag(sub) -> None:

@@ -184,7 +184,8 @@ def _share_cell(d, key, nd=0, counts=False):
     return f"{_fmt(100 * f, nd)} % ({k}/{n})" if counts else _fmt(100 * f, nd)
 
 
-def write_report(records: List[dict], opts, out: Path, machine: str, wall_s: float) -> str:
+def write_report(records: List[dict], opts, out: Path, machine: str, wall_s: float, engine: str = "",
+                 errors: Optional[List[dict]] = None) -> str:
     sets = _sets(records)
     methods = _methods(records)
     by_set = {s: [r for r in records if r["set"] == s] for s in sets}
@@ -199,9 +200,13 @@ def write_report(records: List[dict], opts, out: Path, machine: str, wall_s: flo
                                                for r in records)]
     md = ["# deep-pe bench report", "",
           "Pairs: " + ", ".join(f"{s} {len(by_set[s])}" for s in sets) + f". δ = {opts.delta}. "
-          f"Machine: {machine}. Wall time of this run: {wall_s:.0f} s.", "",
-          "Groups (set, kind where a set mixes kinds, overlap bin: < 10 %, 10–30 %, > 30 %): "
-          + ", ".join(f"{g} {len(v)}" for g, v in sub.items()) + ".", ""]
+          f"Machine: {machine}. Wall time of this run: {wall_s:.0f} s"
+          + (f", {engine}" if engine else "") + ".", ""]
+    if errors:
+        md += [f"Pairs that raised ({len(errors)}; left out of every table, tried again by a rerun): "
+               + "; ".join(f"{e['set']}/{e['pair']}: {e['error']}" for e in errors), ""]
+    md += ["Groups (set, kind where a set mixes kinds, overlap bin: < 10 %, 10–30 %, > 30 %): "
+           + ", ".join(f"{g} {len(v)}" for g, v in sub.items()) + ".", ""]
 
     # --- realism / data ----------------------------------------------------------------------------------
     rows = []

@@ -18,7 +18,7 @@ from typing import Dict, List, Optional
 
 import numpy as np
 
-from .. import visibility
+from .. import parallel, visibility
 from ..config import EVALUATORS, preset
 from ..evaluators import EvaluatorUnavailable, get_evaluator
 from ..metrics import inlier_ratio, is_success, pose_errors
@@ -176,21 +176,48 @@ def _machine() -> str:
             f"Python {platform.python_version()}, {platform.system()} {platform.machine()}")
 
 
-def run_bench(opts: BenchOptions) -> str:
-    """Run (or resume) the benchmark; write OUT/report.md, CSVs and plots; return the Markdown."""
+@dataclass
+class _BenchWorker:
+    """What one worker builds once: the evaluators of every row and the peers."""
+
+    opts: BenchOptions
+    evs: _Evaluators
+    peers: Dict[str, object]
+
+
+def _make_worker(opts: BenchOptions) -> _BenchWorker:
+    return _BenchWorker(opts, _Evaluators(opts), load_peers(opts.peers))
+
+
+def _bench_task(w: _BenchWorker, job: tuple) -> dict:
+    """One pair: decoded from the file's bytes (shipped by the driver, so workers need no shared disk)."""
+    from ..data import load_pair
+
+    set_name, path, data = job
+    return _pair_record(load_pair(path, data=data), set_name, w.opts, w.evs, w.peers)
+
+
+def run_bench(opts: BenchOptions, workers: Optional[int] = None, address: Optional[str] = None) -> str:
+    """Run (or resume) the benchmark; write OUT/report.md, CSVs and plots; return the Markdown.
+
+    ``workers`` / ``address``: pairs run on Ray actors (see ``parallel.Engine``); records are written here,
+    as they arrive, so the folder resumes the same way whichever engine wrote it.
+    """
     from tqdm import tqdm
 
-    from ..data import load_pair
+    from ..parallel import Engine, TaskError
     from .report import write_report
 
     out = Path(opts.out)
-    out.mkdir(parents=True, exist_ok=True)
     for unknown in set(opts.evaluators) - set(EVALUATORS):
         raise ValueError(f"evaluators: unknown {unknown!r} (use {', '.join(EVALUATORS)})")
+    for unknown in set(opts.peers) - set(PEERS):
+        raise ValueError(f"peers: unknown {unknown!r} (use {', '.join(PEERS)})")
     dirs = [Path(d) for d in opts.data]
     for d in dirs:
         if not d.is_dir():
             raise ValueError(f"--data: not a directory: {d}")
+    out.mkdir(parents=True, exist_ok=True)
     sig = opts.signature()
     rec_path = out / "records.jsonl"
     done: Dict[tuple, dict] = {}
@@ -200,10 +227,8 @@ def run_bench(opts: BenchOptions) -> str:
                 r = json.loads(line)
             except json.JSONDecodeError:
                 continue                       # a line cut short by an interrupt
-            if r.get("signature") == sig:
+            if r.get("signature") == sig and "error" not in r:   # a pair that raised is tried again
                 done[(r["set"], r["pair"])] = r
-    evs = _Evaluators(opts)
-    peers = load_peers(opts.peers)
     jobs = []
     for d in dirs:
         manifest = d / "manifest.json"
@@ -216,21 +241,38 @@ def run_bench(opts: BenchOptions) -> str:
         jobs += [(d.name, d / n) for n in names[:opts.limit]]
     if not jobs:
         raise ValueError(f"--pairs: no pair file matches {opts.pairs!r}")
-    records = []
+    keys = [f"{s}/{p.stem}" for s, p in jobs]
+    records: Dict[str, dict] = {k: done[(s, p.stem)] for k, (s, p) in zip(keys, jobs) if (s, p.stem) in done}
+    todo = ((k, (s, str(p), p.read_bytes())) for k, (s, p) in zip(keys, jobs) if k not in records)
+    errors: List[dict] = []
     t_start = time.perf_counter()
-    with rec_path.open("a") as log:
-        for set_name, path in tqdm(jobs, desc="bench", unit="pair", disable=not opts.progress):
-            key = (set_name, path.stem)
-            if key in done:
-                records.append(done[key])
-                continue
-            rec = _pair_record(load_pair(path), set_name, opts, evs, peers)
+    engine = Engine(_make_worker_of(opts), _bench_task, workers=workers, address=address)
+    with engine, rec_path.open("a") as log, tqdm(total=len(jobs), initial=len(records), desc="bench", unit="pair",
+                                                   disable=not opts.progress) as bar:
+        for key, rec in engine.imap(todo):
+            set_name, pair = key.split("/", 1)
+            if isinstance(rec, TaskError):
+                rec = {"set": set_name, "pair": pair, "error": rec.message}
+                errors.append(rec)
+            else:
+                records[key] = rec
             rec["signature"] = sig
             log.write(json.dumps(rec) + "\n")
             log.flush()
-            records.append(rec)
-    md = write_report(records, opts, out, machine=_machine(), wall_s=time.perf_counter() - t_start)
+            bar.update(1)
+    ordered = [records[k] for k in keys if k in records]
+    if not ordered:
+        raise RuntimeError(f"no pair could be benchmarked ({errors[0]['set']}/{errors[0]['pair']}: "
+                           f"{errors[0]['error']})")
+    md = write_report(ordered, opts, out, machine=_machine(), wall_s=time.perf_counter() - t_start,
+                      engine=engine.describe(), errors=errors)
     return md
+
+
+def _make_worker_of(opts: BenchOptions):
+    import functools
+
+    return functools.partial(_make_worker, opts)
 
 
 def _floats(text: str) -> List[float]:
@@ -260,6 +302,7 @@ def add_cli(subparsers) -> None:
                    help="ignore the sensor recorded in the pair files (fsv unavailable, no visibility channel)")
     p.add_argument("--quiet", action="store_true", help="no progress bar")
     p.add_argument("--out", required=True, help="output directory")
+    parallel.add_cli_args(p)
     p.set_defaults(func=run_cli)
 
 
@@ -276,5 +319,7 @@ def run_cli(args) -> int:
                         lambdas=_floats(args.lambdas), deltas=_floats(args.deltas), limit=args.limit, pairs=args.pairs,
                         extra_weights=extra, max_correspondences=args.max_correspondences,
                         use_sensor=not args.no_sensor, progress=not args.quiet)
-    print(run_bench(opts))
+    if args.workers is not None and args.workers < 1:
+        raise ValueError(f"--workers: must be >= 1, got {args.workers}")
+    print(run_bench(opts, workers=args.workers, address=args.ray_address))
     return 0

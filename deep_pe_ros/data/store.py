@@ -11,7 +11,7 @@ import io
 import json
 import zipfile
 from pathlib import Path
-from typing import Iterator, Union
+from typing import Iterator, Optional, Union
 
 import numpy as np
 
@@ -45,12 +45,15 @@ def save_pair(path: PathLike, pair: dict) -> None:
     })
 
 
-def load_pair(path: PathLike) -> dict:
-    """One pair: src, tgt (float32 (N,3)), T (4x4 src→tgt), overlap, kind, voxel, sensor (dict), name."""
+def load_pair(path: PathLike, data: Optional[bytes] = None) -> dict:
+    """One pair: src, tgt (float32 (N,3)), T (4x4 src→tgt), overlap, kind, voxel, sensor (dict), name.
+
+    ``data``: the file's bytes, read elsewhere (a benchmark worker on another machine); ``path`` names it.
+    """
     path = Path(path)
-    if not path.is_file():
+    if data is None and not path.is_file():
         raise ValueError(f"pair file not found: {path}")
-    with np.load(path, allow_pickle=False) as z:
+    with np.load(path if data is None else io.BytesIO(data), allow_pickle=False) as z:
         missing = {"src", "tgt", "T"} - set(z.files)
         if missing:
             raise ValueError(f"{path}: not a pair file (missing {', '.join(sorted(missing))})")
