@@ -34,6 +34,8 @@ class BagError(ValueError):
 
 
 def _one_line(exc: BaseException) -> str:
+    if isinstance(exc, MemoryError):       # found by fuzzing: a corrupt record length asks for exabytes
+        return "MemoryError: a corrupt length field asks for more memory than there is"
     text = str(exc).strip().splitlines()
     return f"{type(exc).__name__}: {text[0]}" if text else type(exc).__name__
 

@@ -24,14 +24,16 @@ def clean(points: np.ndarray, what: str = "cloud", return_mask: bool = False):
     pts = np.asarray(points)
     if pts.ndim != 2 or pts.shape[1] < 3:
         raise CloudError(f"{what}: expected an N×3 array (or more columns), got shape {pts.shape}")
-    if not np.issubdtype(pts.dtype, np.number):
-        raise CloudError(f"{what}: point array is not numeric ({pts.dtype})")
-    pts = pts[:, :3].astype(np.float64, copy=False)
+    if not np.issubdtype(pts.dtype, np.number) or np.issubdtype(pts.dtype, np.complexfloating):
+        raise CloudError(f"{what}: point array is not real numbers ({pts.dtype})")
+    # Finite as float32, the type the pipeline runs in: 1e308 is finite in float64 but inf here.
+    with np.errstate(over="ignore", invalid="ignore"):
+        pts = pts[:, :3].astype(np.float32)
     keep = np.isfinite(pts).all(axis=1)
     pts = pts[keep]
     if len(pts) == 0:
         raise CloudError(f"{what}: no finite points")
-    return (pts.astype(np.float32), keep) if return_mask else pts.astype(np.float32)
+    return (pts, keep) if return_mask else pts
 
 
 def check_extent(points: np.ndarray, voxel_size: float, what: str = "cloud") -> None:

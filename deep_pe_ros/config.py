@@ -178,6 +178,13 @@ class Config:
                 raise ConfigError(f"{name}: {why}")
 
         need(self.preset in PRESETS, "config", f"must be one of {', '.join(PRESETS)}")
+        # Every number must be finite (found by fuzzing the node's parameters: inf passed every range
+        # check written as a lower bound).
+        for f in dataclasses.fields(self):
+            v = getattr(self, f.name)
+            values = v if f.name in ("viewpoint", "sensor_pose") else (v,)
+            need(all(math.isfinite(x) for x in values if isinstance(x, (int, float))), _ROS_NAME.get(f.name, f.name),
+                 "must be a finite number")
         need(math.isfinite(self.voxel_size) and self.voxel_size > 0, "voxel_size", "must be > 0")
         need(self.evaluator in EVALUATORS, "evaluator", f"must be one of {', '.join(EVALUATORS)}")
         need(self.device in DEVICES, "device", f"must be one of {', '.join(DEVICES)}")
@@ -216,6 +223,10 @@ class Config:
         d["viewpoint"] = list(self.viewpoint)
         d["sensor_pose"] = list(self.sensor_pose)
         return d
+
+
+# Config field → the parameter name users see, where they differ.
+_ROS_NAME = {"lambda_": "lambda", "t_m": "t", "preset": "config"}
 
 
 def preset(name: str = "indoor", **overrides: Any) -> Config:

@@ -14,6 +14,7 @@ process that dies costs only its in-flight tasks, which are resubmitted to a fre
 from __future__ import annotations
 
 import os
+import time
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, Callable, Dict, Iterable, Iterator, List, Optional, Tuple
@@ -25,7 +26,9 @@ RAY_HINT = (f"--workers / --ray-address need Ray, which is not installed: pip in
 # file makes the retry succeed. Only acted on inside Ray workers.
 EXIT_KEY_ENV = "DEEP_PE_WORKER_EXIT_KEY"
 EXIT_MARKER_ENV = "DEEP_PE_WORKER_EXIT_MARKER"
-INFLIGHT_PER_WORKER = 2       # one running, one queued: the worker never waits for the driver
+# One task at a time per worker: a worker that dies takes exactly one task with it (a queued second task
+# would hide a few ms of hand-over per pair, against seconds of registration).
+INFLIGHT_PER_WORKER = 1
 
 
 @dataclass
@@ -58,11 +61,18 @@ def add_cli_args(p) -> None:
                         "the cluster's CPUs")
 
 
-def engine_from_args(args, factory: Callable[[], Any], fn: Callable[[Any, Any], Any]) -> "Engine":
+def check_args(args) -> None:
+    """Before any work: a usable worker count, and Ray importable when it is asked for."""
     workers, address = getattr(args, "workers", None), getattr(args, "ray_address", None)
     if workers is not None and workers < 1:
         raise ValueError(f"--workers: must be >= 1, got {workers}")
-    return Engine(factory, fn, workers=workers, address=address)
+    if workers is not None or address is not None:
+        _import_ray()
+
+
+def engine_from_args(args, factory: Callable[[], Any], fn: Callable[[Any, Any], Any]) -> "Engine":
+    check_args(args)
+    return Engine(factory, fn, workers=getattr(args, "workers", None), address=getattr(args, "ray_address", None))
 
 
 def _import_ray():
@@ -114,6 +124,7 @@ class Engine:
         self.parallel = workers is not None or address is not None
         self.nodes = 1
         self.retries = 0
+        self.startup_s = 0.0          # until every worker has built its state
         self._state = None
         self._ray = None
         self._started_ray = False
@@ -122,8 +133,10 @@ class Engine:
 
     # ------------------------------------------------------------------ lifecycle
     def __enter__(self) -> "Engine":
+        t0 = time.perf_counter()
         if not self.parallel:
             self._state = self.factory()
+            self.startup_s = time.perf_counter() - t0
             return self
         ray = self._ray = _import_ray()
         if not ray.is_initialized():
@@ -147,6 +160,7 @@ class Engine:
             self.close()
             raise RuntimeError(f"workers could not start: {errors[0]}")
         self.nodes = len({node for node, _ in placed})
+        self.startup_s = time.perf_counter() - t0
         return self
 
     def __exit__(self, *exc) -> None:
@@ -173,11 +187,13 @@ class Engine:
             return "run serially in one process"
         where = f"cluster {self.address}" if self.address else "a local Ray"
         retried = f", {self.retries} task(s) retried after a worker died" if self.retries else ""
-        return f"run by Ray: {_n(self.workers, 'worker')} on {_n(self.nodes, 'node')} ({where}){retried}"
+        return (f"run by Ray: {_n(self.workers, 'worker')} on {_n(self.nodes, 'node')} ({where}), "
+                f"{self.startup_s:.0f} s to start{retried}")
 
     def info(self) -> Dict[str, Any]:
         return {"engine": "ray" if self.parallel else "serial", "workers": self.workers if self.parallel else 1,
-                "nodes": self.nodes, "address": self.address, "retries": self.retries}
+                "nodes": self.nodes, "address": self.address, "retries": self.retries,
+                "startup_s": round(self.startup_s, 2)}
 
     # ------------------------------------------------------------------ work
     def imap(self, items: Iterable[Tuple[str, Any]]) -> Iterator[Tuple[str, Any]]:

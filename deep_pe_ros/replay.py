@@ -949,6 +949,7 @@ def fleet_summary(summaries: List[dict]) -> dict:
 
 
 def run_cli_replay(args) -> int:
+    parallel.check_args(args)
     values = list(args.target_mode or [])
     if not args.bag and values:
         # ``--target-mode keyframe-every 5 BAG``: argparse's "+" swallowed the bag path; take it back.

@@ -194,7 +194,10 @@ def _bench_task(w: _BenchWorker, job: tuple) -> dict:
     from ..data import load_pair
 
     set_name, path, data = job
-    return _pair_record(load_pair(path, data=data), set_name, w.opts, w.evs, w.peers)
+    t0 = time.perf_counter()
+    rec = _pair_record(load_pair(path, data=data), set_name, w.opts, w.evs, w.peers)
+    rec["pair_wall_ms"] = (time.perf_counter() - t0) * 1e3      # the task's cost, for scaling estimates
+    return rec
 
 
 def run_bench(opts: BenchOptions, workers: Optional[int] = None, address: Optional[str] = None) -> str:
@@ -307,6 +310,7 @@ def add_cli(subparsers) -> None:
 
 
 def run_cli(args) -> int:
+    parallel.check_args(args)
     extra = {}
     for item in args.extra_weights:
         if "=" not in item:
@@ -319,7 +323,5 @@ def run_cli(args) -> int:
                         lambdas=_floats(args.lambdas), deltas=_floats(args.deltas), limit=args.limit, pairs=args.pairs,
                         extra_weights=extra, max_correspondences=args.max_correspondences,
                         use_sensor=not args.no_sensor, progress=not args.quiet)
-    if args.workers is not None and args.workers < 1:
-        raise ValueError(f"--workers: must be >= 1, got {args.workers}")
     print(run_bench(opts, workers=args.workers, address=args.ray_address))
     return 0

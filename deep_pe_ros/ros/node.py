@@ -417,8 +417,10 @@ class RegisterNode(Node):
         except ConfigError as e:
             return SetParametersResult(successful=False, reason=str(e))
         pipe = None
-        # A new evaluator identity means new weights: build it here so a bad path is refused now.
-        if any(getattr(cfg, f) != getattr(self._cfg, f) for f in ("evaluator", "weights", "device", "preset")):
+        # A new evaluator identity means new weights or trust head: build it here so a bad path is refused
+        # now (the calibration was missing from this list: found by fuzzing; the worker then kept the old one).
+        if any(getattr(cfg, f) != getattr(self._cfg, f)
+               for f in ("evaluator", "weights", "device", "preset", "calibration")):
             try:
                 pipe = self._make_pipeline(cfg)
             except StartupError as e:

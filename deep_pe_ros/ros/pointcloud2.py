@@ -89,7 +89,8 @@ def read_xyz(msg, fields: Sequence[str] = ("x", "y", "z"), dtype=np.float64,
                                   f"in point_step {point_step}")
         view = np.ndarray((height, width), dtype=dt, buffer=buf, offset=int(f.offset),
                           strides=(row_step, point_step))
-        out[:, :, i] = view
+        with np.errstate(invalid="ignore"):   # a signalling NaN warns in the cast; NaNs are dropped below
+            out[:, :, i] = view
     pts = out.reshape(-1, len(fields))
     pixels = None
     if return_pixels and height > 1:

@@ -1,0 +1,12 @@
+#!/usr/bin/env bash
+# The commands behind benchmarks/ray/README.md: the main benchmark's first 16 pairs of each test set
+# (48 pairs, every evaluator and peer), serially and on a local Ray with 2 workers, one after the other.
+# Run from the repo root after `make setup` and the data generation of benchmarks/run.sh.
+set -euo pipefail
+D=.venv/bin/deep-pe
+DATA="datasets/test/indoor_hi datasets/test/indoor_lo datasets/test/outdoor"
+OUT=${OUT:-runs/ray_bench}
+rm -rf "$OUT/serial" "$OUT/ray2"
+/usr/bin/time -f "serial wall %e s" $D bench --data $DATA --limit 16 --quiet --out "$OUT/serial" > "$OUT/serial.md"
+/usr/bin/time -f "ray2 wall %e s" $D bench --data $DATA --limit 16 --quiet --workers 2 --out "$OUT/ray2" > "$OUT/ray2.md"
+.venv/bin/python benchmarks/ray/compare.py "$OUT/serial" "$OUT/ray2"
