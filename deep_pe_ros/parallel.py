@@ -139,13 +139,26 @@ class Engine:
             self.startup_s = time.perf_counter() - t0
             return self
         ray = self._ray = _import_ray()
-        if not ray.is_initialized():
-            kw = dict(include_dashboard=False, log_to_driver=False, logging_level="WARNING")
-            if self.address:
-                ray.init(address=self.address, **kw)
-            else:
-                ray.init(num_cpus=self.workers, **kw)
-            self._started_ray = True
+        try:
+            self._start_ray(ray)
+        except Exception as exc:
+            raise RuntimeError(f"cannot start Ray ({TaskError.of(exc).message})") from None
+        return self._init_workers(ray, t0)
+
+    def _start_ray(self, ray) -> None:
+        if ray.is_initialized():
+            return
+        kw = dict(include_dashboard=False, log_to_driver=False, logging_level="WARNING")
+        if self.address:
+            ray.init(address=self.address, **kw)
+        else:
+            # Ray runs workers at nice 15 by default; the local Ray of one command runs its workers at the
+            # command's priority (else on a shared machine they yield to everything and lose to a serial run).
+            os.environ.setdefault("RAY_worker_niceness", "0")
+            ray.init(num_cpus=self.workers, **kw)
+        self._started_ray = True
+
+    def _init_workers(self, ray, t0: float) -> "Engine":
         try:
             if self.workers is None:
                 self.workers = max(1, int(ray.cluster_resources().get("CPU", 1)))
@@ -187,7 +200,7 @@ class Engine:
             return "run serially in one process"
         where = f"cluster {self.address}" if self.address else "a local Ray"
         retried = f", {self.retries} task(s) retried after a worker died" if self.retries else ""
-        return (f"run by Ray: {_n(self.workers, 'worker')} on {_n(self.nodes, 'node')} ({where}), "
+        return (f"run by Ray: {_n(self.workers, 'worker')} (1 CPU each) on {_n(self.nodes, 'node')} ({where}), "
                 f"{self.startup_s:.0f} s to start{retried}")
 
     def info(self) -> Dict[str, Any]:

@@ -642,14 +642,19 @@ class _BagRun:
         self.jobs_done = False       # pass 2 handed out every job it will
         self.error: Optional[str] = None
         self.summary: Optional[dict] = None
-        self.t_start = time.perf_counter()
-        plan.out.mkdir(parents=True, exist_ok=True)
-        self.fh = open(plan.out / "pairs.csv", "w", newline="")
-        self.writer = csv.writer(self.fh)
-        self.writer.writerow(CSV_FIELDS)
-        for row in plan.reused:
-            self._write(row, hold=False)
-        self.fh.flush()
+        self.fh = None
+
+    def start(self) -> None:
+        """Open pairs.csv when pass 2 reaches the bag (a fleet keeps few files open), rows kept first."""
+        if self.fh is None:
+            self.t_start = time.perf_counter()
+            self.plan.out.mkdir(parents=True, exist_ok=True)
+            self.fh = open(self.plan.out / "pairs.csv", "w", newline="")
+            self.writer = csv.writer(self.fh)
+            self.writer.writerow(CSV_FIELDS)
+            for row in self.plan.reused:
+                self._write(row, hold=False)
+            self.fh.flush()
 
     def _write(self, row: list, hold: bool = True) -> None:
         self.writer.writerow(row)
@@ -673,6 +678,7 @@ class _BagRun:
 
     def finish(self, interrupted: bool = False, engine: Optional[dict] = None) -> dict:
         if self.summary is None:
+            self.start()
             self.fh.close()
             info = dict(self.plan.info, interrupted=interrupted, error=self.error,
                         resumed_pairs=len(self.plan.reused), engine=engine,
@@ -720,6 +726,7 @@ def run_replays(plans: Sequence[ReplayPlan], engine=None, progress: Optional[boo
 
     def jobs():
         for i, run in enumerate(runs):
+            run.start()
             try:
                 for key, job in _jobs(run.plan, str(i)):
                     run.submitted += 1
@@ -731,7 +738,7 @@ def run_replays(plans: Sequence[ReplayPlan], engine=None, progress: Optional[boo
     interrupted = False
     try:
         with engine:
-            runs += [_BagRun(p, bar, echo) for p in plans]   # after the engine started: nothing truncated before
+            runs += [_BagRun(p, bar, echo) for p in plans]   # after the engine started: nothing touched before
             for key, row in engine.imap(jobs()):
                 i, k = (int(v) for v in key.split("#"))
                 run = runs[i]

@@ -10,14 +10,13 @@ from __future__ import annotations
 
 import json
 import os
-import signal
 import subprocess
 import sys
-import time
 from pathlib import Path
 
 import numpy as np
 import pytest
+from interrupt import interrupt_after_first_row
 
 from deep_pe_ros.parallel import EXIT_KEY_ENV, EXIT_MARKER_ENV, RAY_HINT, Engine, TaskError
 from deep_pe_ros.replay import CSV_FIELDS, HOLD_ENV, read_pairs_csv, write_demo_bag
@@ -133,7 +132,7 @@ def test_bench_on_two_ray_workers_matches_serial_even_when_a_worker_dies(pair_se
     bad = a[("indoor_hi", "pair_00003")]
     assert bad["error"].startswith(("BadZipFile", "EOFError", "ValueError", "OSError")), bad
     assert "Pairs: indoor_hi 3." in ray.stdout and "Pairs that raised (1;" in ray.stdout
-    assert "run by Ray: 2 workers on 1 node (a local Ray), " in ray.stdout
+    assert "run by Ray: 2 workers (1 CPU each) on 1 node (a local Ray), " in ray.stdout
     assert "s to start, 1 task(s) retried after a worker died" in ray.stdout
     assert "run serially in one process" in serial.stdout
     # Resuming the Ray folder serially recomputes only the pair that raised.
@@ -162,26 +161,12 @@ def test_replay_of_a_folder_of_bags_on_ray_matches_serial_and_resumes_after_ctrl
     assert "fleet: 2 bags, 6 pairs, registration recall" in serial.stdout
 
     # Ray, a worker killed on the second bag's first pair, and Ctrl-C once the first bag's first row is
-    # written (the hold hook keeps the driver there until the signal, however fast the pairs are).
+    # written (the hold hook keeps the driver there until the signal).
     out = tmp_path / "ray"
     env = {**os.environ, EXIT_KEY_ENV: "1#0", EXIT_MARKER_ENV: str(tmp_path / "killed"), HOLD_ENV: "1"}
     cmd = [sys.executable, "-m", "deep_pe_ros.cli", "replay", str(fleet), *REPLAY, "--workers", "2", "--out", str(out)]
-    proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, env=env,
-                            preexec_fn=lambda: signal.signal(signal.SIGINT, signal.SIG_DFL))
-    try:
-        end = time.monotonic() + 300
-        first = out / "walk_0" / "pairs.csv"
-        while time.monotonic() < end and proc.poll() is None:
-            if first.exists() and len(first.read_text().splitlines()) >= 2:
-                break
-            time.sleep(0.05)
-        assert proc.poll() is None, proc.communicate()
-        proc.send_signal(signal.SIGINT)
-        stdout, stderr = proc.communicate(timeout=120)
-    finally:
-        if proc.poll() is None:
-            proc.kill()
-    assert proc.returncode == 130, stdout + stderr
+    code, stdout, stderr = interrupt_after_first_row(cmd, env, out / "walk_0" / "pairs.csv")
+    assert code == 130, stdout + stderr
     part = json.loads((out / "walk_0" / "summary.json").read_text())
     assert part["interrupted"] is True and part["pairs"] >= 1 and part["engine"]["workers"] == 2
     assert "Traceback" not in stderr

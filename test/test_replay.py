@@ -10,13 +10,12 @@ from __future__ import annotations
 import json
 import os
 import shutil
-import signal
 import subprocess
 import sys
-import time
 
 import numpy as np
 import pytest
+from interrupt import interrupt_after_first_row
 
 from deep_pe_ros import bags
 from deep_pe_ros.cli import main as cli_main
@@ -247,26 +246,9 @@ def test_interrupt_keeps_a_valid_partial_csv(mcap_bag, bag_dir):
            "--target-topic", "/map_cloud", "--gt-topic", "/gt_pose", "--evaluator", "cc", "--out", str(out)]
     # The replay holds after its first pair until interrupted: the interrupt lands mid-run however fast
     # the pairs register (the map target is described once, so a whole replay takes under a second).
-    # SIGINT back to its default in the child: a test run started in the background by a non-interactive
-    # shell inherits SIGINT *ignored*, and Python then never raises KeyboardInterrupt (a Ctrl-C at a
-    # terminal always arrives with the default disposition).
-    env = {**os.environ, HOLD_ENV: "1"}
-    proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, env=env,
-                            preexec_fn=lambda: signal.signal(signal.SIGINT, signal.SIG_DFL))
     csv_path = out / "pairs.csv"
-    try:
-        end = time.monotonic() + 120
-        while time.monotonic() < end and proc.poll() is None:
-            if csv_path.exists() and len(csv_path.read_text().splitlines()) >= 2:
-                break
-            time.sleep(0.02)
-        assert proc.poll() is None, proc.communicate()
-        proc.send_signal(signal.SIGINT)
-        stdout, stderr = proc.communicate(timeout=60)
-    finally:
-        if proc.poll() is None:
-            proc.kill()
-    assert proc.returncode == 130, stdout + stderr
+    code, stdout, stderr = interrupt_after_first_row(cmd, {**os.environ, HOLD_ENV: "1"}, csv_path, wait_s=120)
+    assert code == 130, stdout + stderr
     rows = read_pairs_csv(csv_path)
     summary = json.loads((out / "summary.json").read_text())
     assert 1 <= len(rows) < SCANS and summary["interrupted"] is True and summary["pairs"] == len(rows)
