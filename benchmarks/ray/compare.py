@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import json
 import sys
+from collections import Counter
 from pathlib import Path
 
 import numpy as np
@@ -32,10 +33,18 @@ def main(serial: str, other: str) -> None:
     print(f"{len(a)} pairs serial, {len(b)} pairs in {other}; {len(same)} records identical without timings")
     for k in sorted(set(a) ^ set(b)):
         print("  only in one run:", k)
+    by_method = Counter()
     for k in a:
         if k in b and k not in same:
-            diff = [f for f in a[k] if no_time(a[k].get(f)) != no_time(b[k].get(f))]
-            print("  differs:", k, diff)
+            ma, mb = no_time(a[k]).get("methods", {}), no_time(b[k]).get("methods", {})
+            other = [f for f in no_time(a[k]) if f != "methods" and no_time(a[k])[f] != no_time(b[k]).get(f)]
+            for m in sorted(set(ma) | set(mb)):
+                if ma.get(m) != mb.get(m):
+                    by_method[m] += 1
+            if other:
+                print("  differs outside the methods:", k, other)
+    rows = sorted({m for r in a.values() for m in r.get("methods", {})})
+    print("records differing, per row: " + ", ".join(f"{m} {by_method[m]}" for m in rows))
     for name, recs in (("serial", a), ("ray", b)):
         w = np.array([r["pair_wall_ms"] for r in recs.values() if "pair_wall_ms" in r]) / 1e3
         if len(w):

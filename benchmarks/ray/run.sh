@@ -1,17 +1,26 @@
 #!/usr/bin/env bash
 # The commands behind benchmarks/ray/README.md: the main benchmark (every evaluator and peer) on the
 # first 16 pairs of each test set (48 pairs), on a local Ray with 2 workers and serially, one after the
-# other, then the pair-by-pair comparison and the per-pair costs.
+# other, then the pair-by-pair comparison and the per-pair costs; serially again with one thread per
+# library (as each Ray worker runs); KISS-Matcher alone, serially twice (is the peer repeatable?).
 # Run from the repo root after `make setup` and the data generation of benchmarks/run.sh.
 set -euo pipefail
 D=.venv/bin/deep-pe
 DATA="datasets/test/indoor_hi datasets/test/indoor_lo datasets/test/outdoor"
 OUT=${OUT:-runs/ray_bench}
 mkdir -p "$OUT"
-rm -rf "$OUT/serial" "$OUT/ray2"
+rm -rf "$OUT/serial" "$OUT/ray2" "$OUT/serial_1thread" "$OUT/kiss_a" "$OUT/kiss_b"
 uptime
 /usr/bin/time -f "ray2 wall %e s" $D bench --data $DATA --limit 16 --quiet --workers 2 --out "$OUT/ray2" > "$OUT/ray2.md"
 uptime
 /usr/bin/time -f "serial wall %e s" $D bench --data $DATA --limit 16 --quiet --out "$OUT/serial" > "$OUT/serial.md"
 uptime
 .venv/bin/python benchmarks/ray/compare.py "$OUT/serial" "$OUT/ray2"
+/usr/bin/time -f "serial 1-thread wall %e s" env OMP_NUM_THREADS=1 $D bench --data $DATA --limit 16 --quiet \
+    --out "$OUT/serial_1thread" > "$OUT/serial_1thread.md"
+uptime
+.venv/bin/python benchmarks/ray/compare.py "$OUT/serial" "$OUT/serial_1thread"
+for run in a b; do
+  $D bench --data $DATA --limit 16 --quiet --evaluators cc --peers kiss_matcher --out "$OUT/kiss_$run" > /dev/null
+done
+.venv/bin/python benchmarks/ray/compare.py "$OUT/kiss_a" "$OUT/kiss_b"
