@@ -22,8 +22,8 @@ from typing import Any, Callable, Dict, Iterable, Iterator, List, Optional, Tupl
 RAY_PIN = "ray==2.61.0"
 RAY_HINT = (f"--workers / --ray-address need Ray, which is not installed: pip install '{RAY_PIN}' "
             "(or `make setup`, which pins it)")
-# Test hook: the worker that starts the task with this key exits abruptly (os._exit) once; the marker
-# file makes the retry succeed. Only acted on inside Ray workers.
+# Test hook: the worker that starts the task with this key (bench: SET/PAIR, replay: BAG_INDEX#PAIR) exits
+# abruptly (os._exit) once; the marker file makes the retry succeed. Only acted on inside Ray workers.
 EXIT_KEY_ENV = "DEEP_PE_WORKER_EXIT_KEY"
 EXIT_MARKER_ENV = "DEEP_PE_WORKER_EXIT_MARKER"
 # One task at a time per worker: a worker that dies takes exactly one task with it (a queued second task

@@ -30,22 +30,22 @@ def no_time(x):
 def main(serial: str, other: str) -> None:
     a, b = records(Path(serial)), records(Path(other))
     same = [k for k in a if k in b and no_time(a[k]) == no_time(b[k])]
-    print(f"{len(a)} pairs serial, {len(b)} pairs in {other}; {len(same)} records identical without timings")
+    print(f"{len(a)} pairs in {serial}, {len(b)} pairs in {other}; {len(same)} records identical without timings")
     for k in sorted(set(a) ^ set(b)):
         print("  only in one run:", k)
     by_method = Counter()
     for k in a:
         if k in b and k not in same:
             ma, mb = no_time(a[k]).get("methods", {}), no_time(b[k]).get("methods", {})
-            other = [f for f in no_time(a[k]) if f != "methods" and no_time(a[k])[f] != no_time(b[k]).get(f)]
+            outside = [f for f in no_time(a[k]) if f != "methods" and no_time(a[k])[f] != no_time(b[k]).get(f)]
             for m in sorted(set(ma) | set(mb)):
                 if ma.get(m) != mb.get(m):
                     by_method[m] += 1
-            if other:
-                print("  differs outside the methods:", k, other)
+            if outside:
+                print("  differs outside the methods:", k, outside)
     rows = sorted({m for r in a.values() for m in r.get("methods", {})})
     print("records differing, per row: " + ", ".join(f"{m} {by_method[m]}" for m in rows))
-    for name, recs in (("serial", a), ("ray", b)):
+    for name, recs in ((Path(serial).name, a), (Path(other).name, b)):
         w = np.array([r["pair_wall_ms"] for r in recs.values() if "pair_wall_ms" in r]) / 1e3
         if len(w):
             print(f"{name}: per-pair task time mean {w.mean():.2f} s, median {np.median(w):.2f} s, "
