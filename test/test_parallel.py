@@ -61,7 +61,9 @@ def _records(out: Path) -> dict:
 
 def _rows(path: Path) -> list:
     skip = {f"time_{s}_ms" for s in ("features", "matching", "sc2pcr", "evaluation", "refine", "total")}
-    return [{k: r[k] for k in CSV_FIELDS if k not in skip} for r in read_pairs_csv(path)]
+    skip |= {f"t{i}{j}" for i in range(4) for j in range(4)}           # as text; compared as numbers in "T"
+    return [{**{k: r[k] for k in CSV_FIELDS if k not in skip}, "T": [float(v) for v in r["T"].ravel()]}
+            for r in read_pairs_csv(path)]
 
 
 # ----------------------------------------------------------------------------------------- no Ray needed
@@ -92,6 +94,27 @@ def test_commands_run_without_ray_and_workers_says_how_to_get_it(tmp_path):
     code = ("import sys; import deep_pe_ros.cli, deep_pe_ros.replay, deep_pe_ros.bench.runner, deep_pe_ros.parallel,"
             " deep_pe_ros.ros.params, deep_pe_ros.pipeline; print('ray' in sys.modules)")
     assert subprocess.run([sys.executable, "-c", code], capture_output=True, text=True).stdout.strip() == "False"
+
+
+def test_replay_records_a_pair_that_raises_and_goes_on(tmp_path):
+    import functools
+
+    from deep_pe_ros.config import preset
+    from deep_pe_ros.replay import _make_pipeline, _replay_task, plan_replay, run_replays
+
+    def flaky(pipe, job):
+        if job[0] == 1:
+            raise RuntimeError("out of luck\nmore")
+        return _replay_task(pipe, job)
+
+    bag = write_demo_bag(tmp_path / "bag", scans=4)["bag"]
+    cfg = preset("indoor", evaluator="cc", lambda_=0.065)
+    plan = plan_replay(bag, tmp_path / "out", "/points", gt_topic="/gt_pose", config=cfg, plots=False)
+    (summary,) = run_replays([plan], Engine(functools.partial(_make_pipeline, cfg), flaky), progress=False)
+    rows = read_pairs_csv(tmp_path / "out" / "pairs.csv")
+    assert [r["pair"] for r in rows] == [0, 1, 2] and summary["pairs"] == 3 and not summary["interrupted"]
+    assert rows[1]["failed"] == 1 and rows[1]["reason"] == "error: RuntimeError: out of luck"
+    assert rows[0]["reason"] != rows[1]["reason"] and rows[2]["num_candidates"] > 0
 
 
 def test_bad_worker_counts(tmp_path):
@@ -177,7 +200,7 @@ def test_replay_of_a_folder_of_bags_on_ray_matches_serial_and_resumes_after_ctrl
     assert again.returncode == 0, again.stderr
     assert "resumed:" in again.stdout and "ran on Ray: 2 worker(s) on 1 node(s)" in again.stdout
     for bag in ("walk_0", "walk_1"):
-        assert _rows(out / bag / "pairs.csv") == _rows(tmp_path / "serial" / bag / "pairs.csv"), bag
+        assert _same(_rows(out / bag / "pairs.csv"), _rows(tmp_path / "serial" / bag / "pairs.csv")), bag
     s = json.loads((out / "walk_0" / "summary.json").read_text())
     assert s["resumed_pairs"] == part["pairs"] and s["interrupted"] is False
     assert (tmp_path / "killed").read_text() == "1#0"
