@@ -7,7 +7,7 @@ once per worker: in this process when serial (the default, no Ray needed), in ea
 report and the output layout do not depend on where a task ran.
 
 Failures: an exception raised by ``fn`` becomes a ``TaskError`` result (the caller records it); a worker
-process that dies costs only its in-flight tasks, which are resubmitted to a fresh actor (at most
+process that dies costs only the task it was running, which is resubmitted to a fresh actor (at most
 ``max_retries`` times each). Ray is imported only when an engine with workers starts.
 """
 
@@ -43,7 +43,7 @@ class TaskError:
         return cls(f"{type(exc).__name__}: {text[0]}" if text else type(exc).__name__)
 
 
-def _call(fn: Callable, state: Any, key: str, item: Any) -> Any:
+def _call(fn: Callable, state: Any, item: Any) -> Any:
     try:
         return fn(state, item)
     except Exception as exc:            # KeyboardInterrupt and SystemExit go through
@@ -111,7 +111,7 @@ class _Worker:
             if marker.name and not marker.exists():
                 marker.write_text(key)
                 os._exit(1)
-        return _call(self.fn, self.state, key, item)
+        return _call(self.fn, self.state, item)
 
 
 class Engine:
@@ -213,7 +213,7 @@ class Engine:
         """(key, result) per item, in completion order; items are pulled lazily (bounded in flight)."""
         if not self.parallel:
             for key, item in items:
-                yield key, _call(self.fn, self._state, key, item)
+                yield key, _call(self.fn, self._state, item)
             return
         yield from self._imap_ray(iter(items))
 

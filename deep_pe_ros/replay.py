@@ -3,9 +3,11 @@
 ``replay`` reads a bag with ``rosbags`` (no ROS runtime), pairs clouds the way a robot would (each scan
 against the previous one or a keyframe, KITTI-style pairs at least D metres apart, or two topics by
 nearest stamp), registers every pair, and scores it against ground truth from a pose topic or a
-KITTI / TUM poses file. Results go to ``pairs.csv`` row by row (flushed, so an interrupted run keeps
-what it did), ``summary.json`` and two plots. ``write_demo_bag`` makes the bags the tests and the
-README use. Both are ``deep-pe`` subcommands (``replay``, ``make-bag``); see docs/replay.md.
+KITTI / TUM poses file. Results go to ``pairs.csv`` row by row in pair order (flushed, so an interrupted
+run keeps what it did and a rerun resumes after it), ``summary.json`` and two plots; several bags give one
+such folder each and ``fleet.json``. Pairs run serially or on Ray workers (``parallel.Engine``); this
+process alone writes. ``write_demo_bag`` makes the bags the tests and the README use. Both are ``deep-pe``
+subcommands (``replay``, ``make-bag``); see docs/replay.md.
 """
 
 from __future__ import annotations
