@@ -7,7 +7,7 @@
 set -euo pipefail
 D=.venv/bin/deep-pe
 DATA="datasets/test/indoor_hi datasets/test/indoor_lo datasets/test/outdoor"
-OUT=${OUT:-runs/ray_bench}
+OUT=${OUT:-runs/ray_bench}     # run 1: runs/ray_bench, run 2: OUT=runs/ray_bench_quiet
 mkdir -p "$OUT"
 rm -rf "$OUT/serial" "$OUT/ray2" "$OUT/serial_1thread" "$OUT/kiss_a" "$OUT/kiss_b"
 uptime
