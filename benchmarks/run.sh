@@ -38,3 +38,5 @@ $V --extra-weights deep_pe_visibility_ft4_no_sensor=runs/ft_vis_4ep.pt --no-sens
 # Choosing max_violation on the validation splits (benchmarks/fsv/gate.md):
 $D bench --data datasets/val/indoor_hi datasets/val/indoor_lo datasets/val_outdoor/outdoor --evaluators cc,fsv,deep_pe \
     --peers "" --deltas 0.4 --lambdas 0.5 --extra-weights deep_pe_visibility_ft4=runs/ft_vis_4ep.pt --out runs/bench_val
+# Ray (issue 14): --workers 2 against serial on 48 pairs of the main benchmark (benchmarks/ray/README.md):
+bash benchmarks/ray/run.sh                                   # run 1; run 2: OUT=runs/ray_bench_quiet bash benchmarks/ray/run.sh
