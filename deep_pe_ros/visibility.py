@@ -16,10 +16,14 @@ from __future__ import annotations
 
 import math
 from dataclasses import asdict, dataclass
-from typing import Optional, Union
+from typing import TYPE_CHECKING, Optional, Union
 
 import numpy as np
-import torch
+
+# torch is imported inside the functions that use it, so validating a sensor (CLI arguments, node
+# parameters) stays free of its ~1 s import.
+if TYPE_CHECKING:
+    import torch
 
 SENSOR_MODELS = ("none", "pinhole", "spherical")
 
@@ -29,6 +33,7 @@ class SensorError(ValueError):
 
 
 def _int(a, valid):
+    import torch
     return torch.where(valid, a, torch.zeros_like(a)).long()
 
 
@@ -69,6 +74,7 @@ class Pinhole:
 
     def project(self, xyz):
         """(row, col, range, valid) of points (..., 3) in the sensor frame (torch tensors)."""
+        import torch
         z = xyz[..., 2]
         zs = torch.where(z.abs() > 1e-9, z, torch.full_like(z, 1e-9))
         col = torch.round(self.fx * xyz[..., 0] / zs + self.cx)
@@ -120,6 +126,7 @@ class Spherical:
         return self.rows, self.cols
 
     def project(self, xyz):
+        import torch
         x, y, z = xyz[..., 0], xyz[..., 1], xyz[..., 2]
         r = torch.sqrt(x * x + y * y + z * z)
         el = torch.rad2deg(torch.asin((z / r.clamp(min=1e-9)).clamp(-1.0, 1.0)))
@@ -197,12 +204,15 @@ def sensor_from_dict(d: Optional[dict]) -> Optional[SensorModel]:
     raise SensorError(f"sensor model must be one of {', '.join(SENSOR_MODELS)}, not {model!r}")
 
 
-def _t(a, dtype=torch.float32) -> torch.Tensor:
-    return torch.as_tensor(np.asarray(a), dtype=dtype)
+def _t(a, dtype=None) -> torch.Tensor:
+    import torch
+
+    return torch.as_tensor(np.asarray(a), dtype=torch.float32 if dtype is None else dtype)
 
 
 def project(sensor: SensorModel, xyz: np.ndarray):
     """Numpy front end of ``sensor.project``: (row, col, range, valid) arrays of points (..., 3)."""
+    import torch
     r, c, rng, ok = sensor.project(_t(xyz, torch.float64))
     return r.numpy(), c.numpy(), rng.numpy(), ok.numpy()
 
@@ -221,6 +231,7 @@ class RangeImage:
         """z-buffer of ``points`` (sensor frame). ``pixels`` (n, 2) row/col: an organized cloud's own
         grid (height > 1), used as is instead of re-projecting.
         """
+        import torch
         H, W = sensor.shape
         pts = _t(np.asarray(points, np.float64).reshape(-1, 3), torch.float64)
         row, col, rng, ok = sensor.project(pts)
@@ -240,12 +251,14 @@ class RangeImage:
     @classmethod
     def from_raw(cls, raw, sensor: SensorModel, window: int = 1) -> "RangeImage":
         """From a per-pixel nearest-return image (e.g. one saved with the training cache)."""
+        import torch
         raw = torch.as_tensor(raw, dtype=torch.float32)
         return cls(sensor=sensor, ranges=_window_min(raw, int(window), wrap=_wraps(sensor)), raw=raw)
 
     @property
     def coverage(self) -> float:
         """Share of pixels with a return (a sanity number for logs and tests)."""
+        import torch
         return float(torch.isfinite(self.raw).float().mean())
 
 
@@ -255,6 +268,7 @@ def _wraps(sensor: SensorModel) -> bool:
 
 def _window_min(img: torch.Tensor, w: int, wrap: bool = False) -> torch.Tensor:
     """Min over a (2w+1)² window; columns wrap around for a full-circle LiDAR."""
+    import torch
     if w <= 0:
         return img.clone()
     inf = float("inf")
@@ -280,6 +294,7 @@ class Visibility:
 
 
 def _signed_gap(image: RangeImage, X: torch.Tensor):
+    import torch
     row, col, rng, valid = image.sensor.project(X)
     obs = image.ranges.reshape(-1).index_select(0, (row * image.ranges.shape[1] + col).reshape(-1))
     obs = obs.view(row.shape)
@@ -302,12 +317,14 @@ def _poses(R, t):
 
 
 def _moved(points: torch.Tensor, R: torch.Tensor, t: torch.Tensor) -> torch.Tensor:
+    import torch
     return torch.matmul(points, R.transpose(1, 2)) + t[:, None, :]
 
 
 def statistics(image: RangeImage, points: np.ndarray, R: np.ndarray, t: np.ndarray, margin: float,
                chunk: int = 64) -> Visibility:
     """Visibility of ``points`` (source frame) moved by each pose (R (S,3,3), t (S,3)) into ``image``'s frame."""
+    import torch
     Rt, tt = _poses(R, t)
     pts = _t(np.asarray(points, np.float64).reshape(-1, 3))
     S, n = len(Rt), max(len(pts), 1)
@@ -366,6 +383,7 @@ class PairVisibility:
         coarse points): source points into the target image, or (``inverse``) target points into the
         source's image under the inverse pose.
         """
+        import torch
         pts = points if isinstance(points, torch.Tensor) else _t(points)
         pts = pts.float().cpu()
         if inverse:

@@ -48,6 +48,8 @@ def _errors(stderr: str) -> list:
     (["data", "generate", "--kind", "cave"], 2),
     (["make-bag"], 2),
     (["nosuchcommand"], 2),
+    (["register", "a.npy", "b.npy", "--sensor-model", "pinhole", "--sensor-width", "640"], 2),   # bad sensor
+    (["register", "a.npy", "b.npy", "--sensor-model", "spherical", "--sensor-height", "0"], 2),
 ])
 def test_help_and_argument_errors_import_neither_torch_nor_open3d(argv, rc):
     proc = _run(*argv, importtime=True)
