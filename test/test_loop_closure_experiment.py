@@ -299,3 +299,27 @@ def test_online_node_gives_the_offline_decisions(street):
         if T is not None:
             rre, rte = ex.pose_errors(T, k.reg_T)
             assert rre < 1.0 and rte < 0.1
+
+
+@pytest.mark.slow
+def test_experiment_on_two_ray_workers_writes_the_serial_rows(street, tmp_path):
+    """``--workers 2``: the candidates are verified on Ray actors and the CSV is the serial one, row by row."""
+    pytest.importorskip("ray")
+    import csv as _csv
+
+    _, info = street
+    runs = {}
+    for name, workers in (("serial", None), ("ray", 2)):
+        res = ex.run_sequence(info["mcap"]["bag"], tmp_path / name, limit=4, plots=False, progress=False,
+                              workers=workers)
+        with open(tmp_path / name / "candidates.csv") as fh:
+            runs[name] = [{k: v for k, v in r.items() if k != "time_ms"} for r in _csv.DictReader(fh)]
+        runs[name + "_engine"] = res.summary["engine"]
+    assert len(runs["serial"]) == 4
+    assert runs["ray_engine"]["workers"] == 2 and runs["serial_engine"]["workers"] == 1
+    for a, b in zip(runs["serial"], runs["ray"]):
+        for k in a:     # the same numbers; torch threads may differ between a worker and this process
+            try:
+                assert float(a[k]) == pytest.approx(float(b[k]), rel=1e-4, abs=1e-5), k
+            except ValueError:
+                assert a[k] == b[k], k

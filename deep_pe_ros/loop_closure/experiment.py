@@ -23,6 +23,7 @@ import signal
 import sys
 import time
 from dataclasses import dataclass, field
+from functools import partial
 from pathlib import Path
 from typing import Dict, List, Optional, Sequence, Tuple, Union
 
@@ -358,10 +359,15 @@ def agrees_with(T: np.ndarray, guess: np.ndarray, s: Settings) -> bool:
 
 def check_candidate(pipe, kfs: List[Keyframe], c: Candidate, s: Settings) -> Check:
     """ICP from the guess, and one Deep-PE registration with the guess among its candidates."""
+    return check_clouds(pipe, (kfs[c.source].cloud, kfs[c.target].cloud, c, s))
+
+
+def check_clouds(pipe, item) -> Check:
+    """``check_candidate`` on (source cloud, target cloud, candidate, settings): what a Ray worker gets."""
     from ..structures import Cloud
 
+    src, tgt, c, s = item
     t0 = time.perf_counter()
-    src, tgt = kfs[c.source].cloud, kfs[c.target].cloud
     icp_T, fit, rmse = icp_from_guess(src, tgt, c.guess, pipe.config.voxel_size)
     _, hyp_conf, res = pipe.verify(Cloud(points=src), Cloud(points=tgt), c.guess)
     conf = float(res.confidence) if res.confidence is not None else 0.0
@@ -571,11 +577,16 @@ class _Interrupt:
 def run_sequence(bag: PathLike, out: PathLike, topic: str = "/points", gt_topic: str = "/gt_pose",
                  settings: Optional[Settings] = None, config=None, kind: Optional[str] = None,
                  progress: Optional[bool] = None, plots: bool = True, limit: Optional[int] = None,
-                 seed: int = 0, interrupt: Optional[_Interrupt] = None) -> RunResult:
-    """The whole experiment on one bag; writes OUT/candidates.csv (row by row), policies.csv, summary.json."""
+                 seed: int = 0, interrupt: Optional[_Interrupt] = None, workers: Optional[int] = None,
+                 address: Optional[str] = None) -> RunResult:
+    """The whole experiment on one bag; writes OUT/candidates.csv (row by row), policies.csv, summary.json.
+
+    ``workers`` / ``address``: verify the candidates on Ray (see ``deep_pe_ros.parallel``).
+    """
     from tqdm import tqdm
 
     from ..config import preset
+    from ..parallel import Engine, TaskError
     from ..pipeline import Pipeline
 
     out = Path(out)
@@ -596,26 +607,41 @@ def run_sequence(bag: PathLike, out: PathLike, topic: str = "/points", gt_topic:
     label_candidates(cands, kfs, cfg.voxel_size)
     if limit is not None:
         cands = cands[:limit]
-    pipe = Pipeline(cfg)
     checks: List[Check] = []
     intr = interrupt or _Interrupt()
-    with open(out / "candidates.csv", "w", newline="") as fh, (intr if interrupt is None else _Null()):
+    # One task per candidate: serial in this process by default, on Ray workers (each builds its
+    # Pipeline once) with ``workers`` / ``address``. Only this process writes, rows in candidate order.
+    def items():                             # Ctrl-C stops handing out candidates; checked ones are kept
+        for i, c in enumerate(cands):
+            if intr.hit:
+                return
+            yield str(i), (kfs[c.source].cloud, kfs[c.target].cloud, c, s)
+
+    with Engine(partial(Pipeline, cfg), check_clouds, workers=workers, address=address) as eng, \
+            open(out / "candidates.csv", "w", newline="") as fh, (intr if interrupt is None else _Null()):
         w = csv.writer(fh)
         w.writerow(CANDIDATE_FIELDS)
         fh.flush()
-        for i, c in enumerate(tqdm(cands, desc=f"verify {seq.name}", unit="cand", disable=_no_bar(progress),
-                                   leave=False)):
-            if intr.hit:
-                break
-            k = check_candidate(pipe, kfs, c, s)
-            checks.append(k)
-            w.writerow(_cand_row(i, c, k, kfs))
-            fh.flush()
+        done: Dict[int, Check] = {}
+        bar = tqdm(total=len(cands), desc=f"verify {seq.name}", unit="cand", disable=_no_bar(progress), leave=False)
+        for key, k in eng.imap(items()):
+            if isinstance(k, TaskError):
+                raise RuntimeError(f"candidate {key}: {k.message}")
+            done[int(key)] = k
+            bar.update(1)
+            while len(checks) in done:              # write the finished prefix, in candidate order
+                i = len(checks)
+                checks.append(done.pop(i))
+                w.writerow(_cand_row(i, cands[i], checks[-1], kfs))
+                fh.flush()
+        bar.close()
+    engine = eng.info()
     res = evaluate_policies(kfs, cands, checks, s, cfg.lambda_, cfg.max_violation, cfg.voxel_size)
     counts = {lab: sum(c.label == lab for c in cands[:len(checks)]) for lab in ("true", "other", "aliased")}
     summary = {"bag": str(bag), "name": seq.name, "kind": kind, "world": seq.world.get("world", ""),
                "scans": len(seq.clouds), "keyframes": len(kfs), "candidates": len(cands),
                "candidates_checked": len(checks), "labels": counts, "interrupted": bool(intr.hit),
+               "engine": engine,
                "odometry_seconds": round(t_odom, 1),
                "verify_ms_mean": round(float(np.mean([k.time_ms for k in checks])), 1) if checks else None,
                "path_length_m": round(float(np.linalg.norm(np.diff(seq.gt[:, :3, 3], axis=0), axis=1).sum()), 2),
@@ -708,6 +734,9 @@ def add_cli(sub) -> None:
     p.add_argument("--no-plots", action="store_true", help="skip trajectories.png")
     p.add_argument("--progress", dest="progress", action="store_true", default=None, help="force progress bars")
     p.add_argument("--no-progress", dest="progress", action="store_false", help="no progress bars")
+    from ..parallel import add_cli_args
+
+    add_cli_args(p)
     p.set_defaults(func=run_cli)
 
 
@@ -720,7 +749,8 @@ def _config_for(kind: str, world: dict, lam, device):
 def run_experiment(bags_: Sequence[PathLike], out: PathLike, calibration_bags: Sequence[PathLike] = (),
                    topic: str = "/points", gt_topic: str = "/gt_pose", kind: Optional[str] = None,
                    lam: Optional[float] = None, device: Optional[str] = None, limit: Optional[int] = None,
-                   plots: bool = True, progress: Optional[bool] = None) -> dict:
+                   plots: bool = True, progress: Optional[bool] = None, workers: Optional[int] = None,
+                   address: Optional[str] = None) -> dict:
     """Calibrate the gates on ``calibration_bags``, run every bag, write the report; returns its summary."""
     from .report import totals, write_report
 
@@ -738,7 +768,7 @@ def run_experiment(bags_: Sequence[PathLike], out: PathLike, calibration_bags: S
             if intr.hit:
                 break
             r = _run_one(b, out / "calibration" / Path(b).name.replace(".", "_"), topic, gt_topic, kind, lam, device,
-                         None, limit, False, progress, intr)
+                         None, limit, False, progress, intr, workers, address)
             cal.setdefault(r.kind, []).extend(r.rows)
         for k, items in cal.items():
             gates[k] = fit_gates(items, k, 0.05 if k == "indoor" else 0.3)
@@ -748,7 +778,7 @@ def run_experiment(bags_: Sequence[PathLike], out: PathLike, calibration_bags: S
             if intr.hit:
                 break
             r = _run_one(b, out / Path(b).name.replace(".", "_"), topic, gt_topic, kind, lam, device, gates, limit,
-                         plots, progress, intr)
+                         plots, progress, intr, workers, address)
             summaries.append(r.summary)
             print(_line(r.summary), flush=True)
     report = {"sequences": [s["name"] for s in summaries], "gates": gates, "interrupted": intr.hit,
@@ -761,13 +791,15 @@ def run_experiment(bags_: Sequence[PathLike], out: PathLike, calibration_bags: S
     return report
 
 
-def _run_one(bag, out, topic, gt_topic, kind, lam, device, gates, limit, plots, progress, intr) -> RunResult:
+def _run_one(bag, out, topic, gt_topic, kind, lam, device, gates, limit, plots, progress, intr, workers=None,
+             address=None) -> RunResult:
     seq_world = _peek_world(bag, topic, gt_topic)
     k = kind or seq_world.get("kind") or "outdoor"
     s = Settings.for_kind(k, **((gates or {}).get(k) and {kk: vv for kk, vv in gates[k].items()
                                                           if kk != "fitted_on"} or {}))
     cfg = _config_for(k, seq_world, lam, device)
-    return run_sequence(bag, out, topic, gt_topic, s, cfg, k, progress, plots, limit, interrupt=intr)
+    return run_sequence(bag, out, topic, gt_topic, s, cfg, k, progress, plots, limit, interrupt=intr, workers=workers,
+                        address=address)
 
 
 def _peek_world(bag, topic, gt_topic) -> dict:
@@ -800,8 +832,11 @@ def _line(s: dict) -> str:
 
 
 def run_cli(args) -> int:
+    from ..parallel import check_args
+
+    check_args(args)                       # a bad --workers, or no Ray, is one line before any work
     rep = run_experiment(args.bags, args.out, args.calibration_bags, args.topic, args.gt_topic, args.kind, args.lam,
-                         args.device, args.limit, not args.no_plots, args.progress)
+                         args.device, args.limit, not args.no_plots, args.progress, args.workers, args.ray_address)
     print(f"wrote {args.out}/report.md, policies.csv, summary.json" + (" [INTERRUPTED]" if rep["interrupted"] else ""))
     return 130 if rep["interrupted"] else 0
 
