@@ -7,15 +7,20 @@ import numpy as np
 from .structures import Correspondences, Features
 
 
-def _knn(A: np.ndarray, B: np.ndarray, k: int, chunk: int = 4096):
-    """K smallest feature distances sqrt(2 − 2⟨a, b⟩) from each row of A to B (unit rows), blocked GEMM."""
+def _knn(A: np.ndarray, B: np.ndarray, k: int, chunk: int = 4096, device: str = "cpu"):
+    """K smallest feature distances sqrt(2 − 2⟨a, b⟩) from each row of A to B (unit rows), blocked GEMM
+    on ``device`` (``auto`` = CUDA when torch sees one).
+    """
     import torch
 
+    from .sc2pcr import resolve_device
+
+    dev = resolve_device(device)
     k = min(k, len(B))
     idx = np.empty((len(A), k), dtype=np.int64)
     dist = np.empty((len(A), k), dtype=np.float32)
-    At = torch.as_tensor(np.asarray(A, dtype=np.float32))
-    Bt = torch.as_tensor(np.asarray(B, dtype=np.float32)).T.contiguous()
+    At = torch.as_tensor(np.asarray(A, dtype=np.float32), device=dev)
+    Bt = torch.as_tensor(np.asarray(B, dtype=np.float32), device=dev).T.contiguous()
     with torch.no_grad():
         for s in range(0, len(A), chunk):
             sim = At[s:s + chunk] @ Bt
@@ -23,8 +28,8 @@ def _knn(A: np.ndarray, B: np.ndarray, k: int, chunk: int = 4096):
                 best, nn = sim.max(dim=1, keepdim=True)
             else:
                 best, nn = torch.topk(sim, k, dim=1, sorted=True)
-            idx[s:s + chunk] = nn.numpy()
-            dist[s:s + chunk] = torch.sqrt(torch.clamp(2.0 - 2.0 * best, min=0.0) + 1e-6).numpy()
+            idx[s:s + chunk] = nn.cpu().numpy()
+            dist[s:s + chunk] = torch.sqrt(torch.clamp(2.0 - 2.0 * best, min=0.0) + 1e-6).cpu().numpy()
     return idx, dist
 
 
@@ -58,7 +63,7 @@ def _keep_by_evidence(xyz: np.ndarray, ratio: np.ndarray, n: int, spread: bool, 
 
 
 def match(source: Features, target: Features, max_correspondences: int = 2500, mutual: bool = False,
-          k_rel: int = 0, seed: int = 0, selection: str = "uniform") -> Correspondences:
+          k_rel: int = 0, seed: int = 0, selection: str = "uniform", device: str = "cpu") -> Correspondences:
     """Nearest target descriptor for every source keypoint (many-to-one allowed, as SC2-PCR does).
 
     With ``mutual`` only pairs that are each other's nearest neighbour survive. Above
@@ -67,6 +72,7 @@ def match(source: Features, target: Features, max_correspondences: int = 2500, m
     lowest feature-distance ratio to the second-best match; ``twoway`` = target→source matches join the
     source→target ones before the ratio ranking; ``spread`` / ``twoway_spread`` rank within spatial
     cells first. ``k_rel`` > 0 also keeps each source keypoint's k_rel feature neighbours for FS-TCD.
+    ``device``: where the descriptor GEMMs run (``cpu``, ``cuda``, ``auto``).
     """
     if selection not in SELECTIONS:
         raise ValueError(f"correspondence_selection: unknown {selection!r} (use {', '.join(SELECTIONS)})")
@@ -77,19 +83,19 @@ def match(source: Features, target: Features, max_correspondences: int = 2500, m
         rows = np.arange(n_src, dtype=np.int64)
         if n_src > max_correspondences:
             rows = np.sort(np.random.default_rng(seed).choice(n_src, max_correspondences, replace=False))
-        idx, dist = _knn(source.fpfh[rows], target.fpfh, max(1, k_rel))
+        idx, dist = _knn(source.fpfh[rows], target.fpfh, max(1, k_rel), device=device)
         return Correspondences(src_idx=rows, tgt_idx=idx[:, 0].copy(), P=source.xyz[rows], Q=target.xyz[idx[:, 0]],
                                fdist=dist[:, 0].copy(), knn_idx=idx if k_rel else None,
                                knn_dist=dist if k_rel else None)
     k = max(2 if selection != "uniform" else 1, k_rel)
-    idx, dist = _knn(source.fpfh, target.fpfh, k)
+    idx, dist = _knn(source.fpfh, target.fpfh, k, device=device)
     src = np.arange(n_src, dtype=np.int64)
     tgt = idx[:, 0].copy()
     fd = dist[:, 0].copy()
     ratio = dist[:, 0] / np.maximum(dist[:, 1], 1e-6) if idx.shape[1] > 1 else np.zeros(len(src), np.float32)
     two = selection.startswith("twoway")
     if mutual or two:
-        back, bdist = _knn(target.fpfh, source.fpfh, 2 if two else 1)
+        back, bdist = _knn(target.fpfh, source.fpfh, 2 if two else 1, device=device)
     if mutual:
         keep = back[tgt, 0] == src
         src, tgt, fd, ratio = src[keep], tgt[keep], fd[keep], ratio[keep]

@@ -67,7 +67,8 @@ def prepare(source: CloudLike, target: CloudLike, config: Config, hypotheses: Op
     timings["features"] = _ms(t0)
     t0 = time.perf_counter()
     k_rel = config.fs_tcd_k_rel if (need_knn or config.evaluator == "fs_tcd") else 0
-    corr = matching.match(fs, ft, config.max_correspondences, config.mutual, k_rel, config.seed)
+    corr = matching.match(fs, ft, config.max_correspondences, config.mutual, k_rel, config.seed,
+                          device=config.device)
     timings["matching"] = _ms(t0)
     t0 = time.perf_counter()
     cands = sc2pcr.generate(corr.P, corr.Q, config.d_thr, config.nms_radius, config.seed_ratio,

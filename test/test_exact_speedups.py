@@ -68,3 +68,34 @@ def test_coarse_fpfh_of_kept_rows_equals_the_full_pass_in_their_order():
     n_rows, d_rows = _fpfh(pts, 0.1, 0.25, (0.5, 0.5, 2.0), rows=rows)
     np.testing.assert_array_equal(n_rows, n_all)
     np.testing.assert_allclose(d_rows, d_all[rows], atol=1e-6)
+
+
+def _has_cuda() -> bool:
+    import torch
+
+    return torch.cuda.is_available()
+
+
+@pytest.mark.skipif(_has_cuda(), reason="checks the error of a machine without CUDA")
+def test_cuda_without_a_gpu_is_a_clear_error():
+    fs, ft = _features(50, 5), _features(40, 6)
+    with pytest.raises(RuntimeError, match="no CUDA device"):
+        matching.match(fs, ft, 20, device="cuda")
+    corr = matching.match(fs, ft, 20, device="auto")       # auto falls back to the CPU
+    np.testing.assert_array_equal(corr.tgt_idx, matching.match(fs, ft, 20).tgt_idx)
+
+
+@pytest.mark.skipif(not _has_cuda(), reason="no CUDA device")
+def test_matching_and_sc2pcr_on_cuda_match_the_cpu():
+    fs, ft = _features(900, 0), _features(700, 1)
+    cpu = matching.match(fs, ft, 300, seed=7)
+    gpu = matching.match(fs, ft, 300, seed=7, device="cuda")
+    np.testing.assert_array_equal(gpu.src_idx, cpu.src_idx)
+    np.testing.assert_array_equal(gpu.tgt_idx, cpu.tgt_idx)
+    rng = np.random.default_rng(3)
+    P = rng.uniform(-2, 2, (600, 3)).astype(np.float32)
+    Q = P + np.float32(0.5)
+    Q[300:] = rng.uniform(-2, 2, (300, 3))
+    a = sc2pcr.generate(P, Q, 0.1, 0.1, device="cpu")
+    b = sc2pcr.generate(P, Q, 0.1, 0.1, device="cuda")
+    np.testing.assert_allclose(b.T, a.T, atol=1e-3)
