@@ -19,7 +19,6 @@ from __future__ import annotations
 
 import argparse
 import os
-import platform
 import re
 import subprocess
 import sys
@@ -32,20 +31,6 @@ import numpy as np
 REPO = Path(__file__).resolve().parents[1]
 REAL = REPO.parent / "shared/data/real/3dmatch_demo.npz"
 STAGES = ("features", "matching", "sc2pcr", "evaluation", "refine", "total")
-
-
-def _machine() -> str:
-    cpu = platform.processor() or platform.machine()
-    try:
-        for line in Path("/proc/cpuinfo").read_text().splitlines():
-            if line.startswith("model name"):
-                cpu = line.split(":", 1)[1].strip()
-                break
-    except OSError:
-        pass
-    import torch
-
-    return f"{cpu}, {os.cpu_count()} cores, torch {torch.__version__} ({torch.get_num_threads()} threads)"
 
 
 def _open3d_ransac(src, tgt, voxel):
@@ -83,7 +68,7 @@ def real_pair(repeats: int) -> list:
         pl = Pipeline(preset("indoor", evaluator=ev))
         runs = []
         for _ in range(repeats):
-            pl._target = None                      # one-shot pairs: nothing reused
+            pl.forget_target()                     # one-shot pairs: nothing reused
             runs.append(pl.register(src, tgt))
         med = {k: float(np.median([r.timings_ms.get(k, 0.0) for r in runs])) for k in STAGES}
         out.append(f"| pipeline, {ev} | " + " | ".join(f"{med[k]:.0f}" for k in STAGES)
@@ -120,7 +105,7 @@ def generated(n_pairs: int) -> list:
     stages = []
     for f in tqdm(files, desc="indoor_lo", leave=False):
         p = load_pair(f)
-        pl._target = None
+        pl.forget_target()
         res = pl.register(p["src"], p["tgt"])
         stages.append(res.timings_ms)
         t["pipeline"].append(res.timings_ms["total"])
@@ -188,8 +173,10 @@ def main(argv=None) -> int:
     if not REAL.exists():
         print(f"speed: the real pair is missing ({REAL})", file=sys.stderr)
         return 2
+    from deep_pe_ros.bench.runner import machine
+
     t0 = time.time()
-    lines = [f"Machine: {_machine()}; load average {os.getloadavg()[0]:.2f} at the start.", ""]
+    lines = [f"Machine: {machine()}; load average {os.getloadavg()[0]:.2f} at the start.", ""]
     for part in (real_pair(args.repeats), generated(args.pairs), budgets(3)):
         lines += part + [""]
     if args.node:

@@ -13,7 +13,7 @@ def _knn(A: np.ndarray, B: np.ndarray, k: int, chunk: int = 4096, device: str = 
     """
     import torch
 
-    from .sc2pcr import resolve_device
+    from .devices import resolve_device
 
     dev = resolve_device(device)
     k = min(k, len(B))

@@ -215,6 +215,10 @@ class Pipeline:
             self._evaluator.config = new
         self._config = new
 
+    def forget_target(self) -> None:
+        """Describe the next pair's target afresh even if it is unchanged (one-shot timings)."""
+        self._target = None
+
     @property
     def evaluator(self) -> Evaluator:
         return self._evaluator

@@ -10,19 +10,9 @@ from __future__ import annotations
 
 import numpy as np
 
+from .devices import resolve_device
 from .geometry import weighted_kabsch
 from .structures import Candidates
-
-
-def resolve_device(device: str = "auto"):
-    """``auto`` → CUDA when torch sees a GPU, else CPU."""
-    import torch
-
-    if device == "auto":
-        return torch.device("cuda" if torch.cuda.is_available() else "cpu")
-    if device == "cuda" and not torch.cuda.is_available():
-        raise RuntimeError("device: cuda requested but torch sees no CUDA device")
-    return torch.device(device)
 
 
 def _pdist(X):

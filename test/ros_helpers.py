@@ -226,6 +226,21 @@ class Client:
         assert client.wait_for_services(timeout_sec=20.0), "parameter services not available"
         return client
 
+    def open_hypotheses(self):
+        """A reliable publisher of the node's ``~/hypothesis``, the list its ``~/hypothesis_confidence``
+        values land in, and a check that both ends are matched.
+        """
+        from geometry_msgs.msg import TransformStamped
+        from rclpy.qos import QoSProfile, ReliabilityPolicy
+        from std_msgs.msg import Float32
+
+        qos = QoSProfile(depth=10, reliability=ReliabilityPolicy.RELIABLE)
+        pub = self.node.create_publisher(TransformStamped, f"/{NODE}/hypothesis", qos)
+        scores: list = []
+        sub = self.node.create_subscription(Float32, f"/{NODE}/hypothesis_confidence",
+                                            lambda m: self._add(scores, m.data), qos)
+        return pub, scores, lambda: pub.get_subscription_count() >= 1 and sub.get_publisher_count() >= 1
+
     def call(self, future, timeout: float = 20.0):
         assert wait_until(future.done, timeout), "service call timed out"
         return future.result()

@@ -141,9 +141,6 @@ def test_node_scores_hypotheses_end_to_end(test_pairs, verified):
     """Clouds + hypothesis into register_node; ~/hypothesis_confidence of the true guess beats a 30° one."""
     import rclpy
     import ros_helpers as rh
-    from geometry_msgs.msg import TransformStamped
-    from rclpy.qos import QoSProfile, ReliabilityPolicy
-    from std_msgs.msg import Float32
 
     from deep_pe_ros.geometry import rre_deg, rte_m
 
@@ -164,14 +161,10 @@ def test_node_scores_hypotheses_end_to_end(test_pairs, verified):
     client = None
     try:
         client = rh.Client("hypothesis_client", context=ctx)
-        qos = QoSProfile(depth=10, reliability=ReliabilityPolicy.RELIABLE)
-        pub_h = client.node.create_publisher(TransformStamped, f"/{rh.NODE}/hypothesis", qos)
-        scores = []
-        sub = client.node.create_subscription(Float32, f"/{rh.NODE}/hypothesis_confidence",
-                                              lambda m: client._add(scores, m.data), qos)
+        pub_h, scores, matched = client.open_hypotheses()
         node.wait_ready()
         client.wait_connected()
-        assert rh.wait_until(lambda: pub_h.get_subscription_count() >= 1 and sub.get_publisher_count() >= 1, 30)
+        assert rh.wait_until(matched, 30)
         client.warm_up(rh.cloud_msg(tgt[:500], "map", rh.stamp(1)))
 
         def send_pair(st):

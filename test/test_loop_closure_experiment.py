@@ -235,9 +235,6 @@ def test_online_node_gives_the_offline_decisions(street):
     """
     import rclpy
     import ros_helpers as rh
-    from geometry_msgs.msg import TransformStamped
-    from rclpy.qos import QoSProfile, ReliabilityPolicy
-    from std_msgs.msg import Float32
 
     from deep_pe_ros.config import preset
     from deep_pe_ros.pipeline import Pipeline
@@ -263,14 +260,10 @@ def test_online_node_gives_the_offline_decisions(street):
     client = None
     try:
         client = rh.Client("slam_backend", context=ctx)
-        qos = QoSProfile(depth=10, reliability=ReliabilityPolicy.RELIABLE)
-        pub_h = client.node.create_publisher(TransformStamped, f"/{rh.NODE}/hypothesis", qos)
-        scores = []
-        sub = client.node.create_subscription(Float32, f"/{rh.NODE}/hypothesis_confidence",
-                                              lambda m: client._add(scores, m.data), qos)
+        pub_h, scores, matched = client.open_hypotheses()
         node.wait_ready(120)
         client.wait_connected()
-        assert rh.wait_until(lambda: pub_h.get_subscription_count() >= 1 and sub.get_publisher_count() >= 1, 30)
+        assert rh.wait_until(matched, 30)
         client.warm_up(rh.cloud_msg(kfs[0].cloud[:500], "kf_target", rh.stamp(1)))
         online = []
         for k, c in enumerate(pick):

@@ -160,21 +160,27 @@ def _pair_record(pair: dict, set_name: str, opts: BenchOptions, evs: _Evaluators
     return rec
 
 
-def _machine() -> str:
+def cpu_name() -> str:
+    """The CPU's model name (``/proc/cpuinfo``), for the machine line of a report; torch-free."""
+    import platform
+
+    try:
+        for line in Path("/proc/cpuinfo").read_text().splitlines():
+            if line.startswith("model name"):
+                return line.split(":", 1)[1].strip()
+    except OSError:
+        pass
+    return platform.processor() or "unknown CPU"
+
+
+def machine() -> str:
+    """CPU, cores, torch and its threads, Python and OS: what every timing report quotes."""
     import os
     import platform
 
     import torch
 
-    cpu = platform.processor() or "unknown CPU"
-    try:
-        for line in Path("/proc/cpuinfo").read_text().splitlines():
-            if line.startswith("model name"):
-                cpu = line.split(":", 1)[1].strip()
-                break
-    except OSError:
-        pass
-    return (f"{cpu}, {os.cpu_count()} cores, torch {torch.__version__} ({torch.get_num_threads()} threads), "
+    return (f"{cpu_name()}, {os.cpu_count()} cores, torch {torch.__version__} ({torch.get_num_threads()} threads), "
             f"Python {platform.python_version()}, {platform.system()} {platform.machine()}")
 
 
@@ -269,7 +275,7 @@ def run_bench(opts: BenchOptions, workers: Optional[int] = None, address: Option
     if not ordered:
         raise RuntimeError(f"no pair could be benchmarked ({errors[0]['set']}/{errors[0]['pair']}: "
                            f"{errors[0]['error']})")
-    md = write_report(ordered, opts, out, machine=_machine(), wall_s=time.perf_counter() - t_start,
+    md = write_report(ordered, opts, out, machine=machine(), wall_s=time.perf_counter() - t_start,
                       engine=engine.describe(), errors=errors)
     return md
 

@@ -16,9 +16,10 @@ import numpy as np
 import torch
 
 from ..confidence import resolve_head
+from ..devices import resolve_device
 from ..evaluators import Evaluator, correspondence_count
 from ..structures import Candidates, Scores
-from .weights import WeightsError, default_weights_path, load_weights, resolve_device
+from .weights import WeightsError, default_weights_path, load_weights
 
 _TOKENS = itertools.count()
 

@@ -123,12 +123,3 @@ def default_weights_path(preset: str = "indoor") -> Path:
                       stacklevel=2)
         return fallback
     return path
-
-
-def resolve_device(device: str = "auto") -> torch.device:
-    """``auto`` → CUDA when available, else CPU; an explicit ``cuda`` without CUDA is an error."""
-    if device in ("", "auto", None):
-        return torch.device("cuda" if torch.cuda.is_available() else "cpu")
-    if str(device).startswith("cuda") and not torch.cuda.is_available():
-        raise RuntimeError("Deep-PE: device 'cuda' requested but CUDA is not available")
-    return torch.device(device)
