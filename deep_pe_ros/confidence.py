@@ -17,6 +17,11 @@ for (``deep_pe_<preset>.trust.json``):
   is *far* from i (not within the support radius); a confident far alternative means the scene is
   ambiguous (§13.3).
 
+* **free-space stage** (optional, when a sensor model is known) — the chosen, refined pose's
+  confidence = σ(a·logit(p) + b·violation % + c), a ≥ 0, b ≤ 0: the share of its points that the
+  target sensor would have seen in front of its surface (design note §12.7) is evidence no candidate
+  cue carries. Fitted on generated validation pairs with sensors (``benchmarks/trust/fit_visibility.py``).
+
 The pipeline chooses the candidate with the highest calibrated confidence (on generated object val
 scans that beat the network's own ranking by 17–18 points, on generated rooms it tied or gained 1–2),
 ``confidence`` stays in [0, 1] and ``failed = confidence < λ`` plus the pipeline's gates.
@@ -33,6 +38,9 @@ from typing import Dict, Optional, Sequence, Tuple
 import numpy as np
 
 SELECT_FEATURES = ("logit", "log_support", "inlier_fraction", "log_cc_rel")
+VISIBILITY_FEATURES = ("logit", "violation_pct")
+VISIBILITY_SIGNS = (1, -1)  # a higher head confidence never counts against the pose, free-space violation never for it
+VIOLATION_CLIP_PCT = 20.0   # beyond 20 % of the tested points in free space a pose is as wrong as it gets
 CALIBRATION_FEATURES = ("score", "ambiguity", "log_support", "inlier_fraction", "logit", "far_conf")
 FORMAT = "deep_pe_ros.trust/1"
 AMBIGUITY_CLIP = 10.0       # no far alternative at all = as unambiguous as it gets
@@ -108,6 +116,8 @@ class TrustHead:
     support_deg: float = 10.0
     support_voxels: float = 6.0
     meta: Dict = field(default_factory=dict)
+    vis_w: Optional[np.ndarray] = None    # free-space stage (None = not fitted: the confidence is kept)
+    vis_b: float = 0.0
 
     def cues(self, R, t, cc, conf, num_corr: int, voxel: float) -> CandidateCues:
         return candidate_cues(R, t, cc, conf, num_corr, voxel, self.support_deg, self.support_voxels)
@@ -122,11 +132,23 @@ class TrustHead:
         s = self.score(cues)
         return s, sigmoid(calibration_matrix(cues, s) @ self.cal_w + self.cal_b)
 
+    def with_visibility(self, confidence: float, violation: Optional[float]) -> float:
+        """The chosen pose's confidence once its free-space violation is known (a sensor model exists):
+        σ(v·[logit(confidence), violation %] + c), fitted on generated pairs with sensors. Without a fitted
+        stage or a violation it is ``confidence`` unchanged.
+        """
+        if self.vis_w is None or violation is None or not np.isfinite(violation):
+            return confidence
+        return float(sigmoid(visibility_matrix([confidence], [violation]) @ self.vis_w + self.vis_b)[0])
+
     def to_dict(self) -> dict:
-        return {"format": FORMAT, "select_features": list(SELECT_FEATURES), "select_w": self.select_w.tolist(),
-                "calibration_features": list(CALIBRATION_FEATURES), "cal_w": self.cal_w.tolist(),
-                "cal_b": float(self.cal_b), "support_deg": self.support_deg,
-                "support_voxels": self.support_voxels, "meta": self.meta}
+        d = {"format": FORMAT, "select_features": list(SELECT_FEATURES), "select_w": self.select_w.tolist(),
+             "calibration_features": list(CALIBRATION_FEATURES), "cal_w": self.cal_w.tolist(),
+             "cal_b": float(self.cal_b), "support_deg": self.support_deg,
+             "support_voxels": self.support_voxels, "meta": self.meta}
+        if self.vis_w is not None:
+            d.update(visibility_features=list(VISIBILITY_FEATURES), vis_w=self.vis_w.tolist(), vis_b=float(self.vis_b))
+        return d
 
     def save(self, path) -> Path:
         path = Path(path)
@@ -155,7 +177,24 @@ class TrustHead:
             raise TrustError(f"trust head {path}: features do not match this build")
         if not (np.isfinite(sw).all() and np.isfinite(cw).all() and np.isfinite(head.cal_b)):
             raise TrustError(f"trust head {path}: non-finite weights")
+        if "vis_w" in d:
+            try:
+                vw, vb = np.asarray(d["vis_w"], np.float64), float(d["vis_b"])
+            except (KeyError, TypeError, ValueError) as e:
+                raise TrustError(f"trust head {path}: bad free-space stage ({e})") from None
+            if vw.shape != (len(VISIBILITY_FEATURES),) or list(d.get("visibility_features", [])) != list(
+                    VISIBILITY_FEATURES):
+                raise TrustError(f"trust head {path}: free-space features do not match this build")
+            if not (np.isfinite(vw).all() and np.isfinite(vb)):
+                raise TrustError(f"trust head {path}: non-finite weights")
+            head.vis_w, head.vis_b = vw, vb
         return head
+
+
+def visibility_matrix(confidence, violation) -> np.ndarray:
+    """n×2 inputs of the free-space stage: the head's logit and the violation in percent (clipped)."""
+    v = np.clip(100.0 * np.asarray(violation, np.float64).reshape(-1), 0.0, VIOLATION_CLIP_PCT)
+    return np.stack([logit(np.asarray(confidence, np.float64).reshape(-1)), v], axis=1)
 
 
 def head_path_for(weights: Path, preset: Optional[str] = None) -> Path:

@@ -47,6 +47,10 @@ class Evaluator:
     def score(self, candidates: Candidates, ctx: PairContext) -> Scores:  # pragma: no cover - interface
         raise NotImplementedError
 
+    def chosen_confidence(self, confidence: float, violation: Optional[float]) -> float:
+        """The chosen, refined pose's confidence once its free-space violation is known (None: no sensor)."""
+        return confidence
+
 
 def correspondence_count(res: np.ndarray, tau: float) -> np.ndarray:
     return (res < tau).sum(axis=1).astype(np.float64)

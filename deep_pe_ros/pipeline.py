@@ -141,7 +141,7 @@ def select(prep: Prepared, evaluator: Evaluator, config: Optional[Config] = None
         gates.append(f"free-space violation {100 * violation:.1f} % above max_violation "
                      f"{100 * cfg.max_violation:.1f} %")
     if scores.confidence is not None:
-        conf = float(scores.confidence[pick])
+        conf = evaluator.chosen_confidence(float(scores.confidence[pick]), violation)
         if conf < cfg.lambda_:
             reason = f"confidence {conf:.3f} below lambda {cfg.lambda_:.3f}"
     reason = reason or (gates[0] if gates else "")

@@ -263,3 +263,12 @@ def test_manifest_order_limit_and_pairs_glob(tmp_path, monkeypatch):
     assert seen == ["dragon_z", "dragon_a"] and "Pairs: dev 2." in md
     with pytest.raises(ValueError, match="no pair file matches"):
         run_bench(BenchOptions(out=str(tmp_path / "o3"), pairs="bunny_*", **base))
+
+
+def test_extra_row_head_per_preset():
+    """An extra row can name one trust head per preset (mixed indoor / outdoor sets)."""
+    h = runner_mod.head_for_preset
+    assert h("indoor:a.json,outdoor:b.json", "outdoor") == "b.json"
+    assert h("indoor:a.json,outdoor:b.json", "indoor") == "a.json"
+    assert h("indoor:a.json", "object") == "auto"                  # unnamed preset: its shipped head
+    assert h("none", "indoor") == "none" and h("x.trust.json", "outdoor") == "x.trust.json" and h("", "indoor") == ""

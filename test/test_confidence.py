@@ -140,3 +140,53 @@ def test_sign_constrained_fit_keeps_the_prior_direction():
     same, b = C.fit_logistic(X, y, l2=0.0, signs=(0, 0))          # unconstrained L-BFGS = Newton
     w_n, b_n = C.fit_logistic(X, y, l2=0.0)
     assert np.allclose(same, w_n, atol=1e-3) and b == pytest.approx(b_n, abs=1e-3)
+
+
+def test_free_space_stage_lowers_confidence_with_violation_and_is_optional(tmp_path):
+    h = _head()
+    assert h.with_visibility(0.8, 0.3) == 0.8                       # not fitted: confidence unchanged
+    h.vis_w, h.vis_b = np.array([1.0, -1.0]), 0.5
+    assert h.with_visibility(0.8, None) == 0.8                      # no sensor model: unchanged
+    got = [h.with_visibility(0.6, v) for v in (0.0, 0.005, 0.02, 0.1, 0.2, 0.9)]
+    assert all(a > b for a, b in zip(got[:4], got[1:5])) and got[4] == got[5]   # monotone, clipped at 20 %
+    assert got[0] == pytest.approx(C.sigmoid(C.logit(np.array(0.6)) + 0.5))
+    assert all(0.0 <= g <= 1.0 for g in got)
+    back = C.TrustHead.load(h.save(tmp_path / "v.trust.json"))
+    assert np.array_equal(back.vis_w, h.vis_w) and back.vis_b == 0.5
+    assert back.with_visibility(0.6, 0.02) == h.with_visibility(0.6, 0.02)
+    d = h.to_dict()
+    d["vis_w"] = [1.0]
+    (tmp_path / "bad.json").write_text(json.dumps(d))
+    with pytest.raises(C.TrustError, match="free-space features"):
+        C.TrustHead.load(tmp_path / "bad.json")
+    d["vis_w"] = [1.0, float("nan")]
+    (tmp_path / "bad.json").write_text(json.dumps(d))
+    with pytest.raises(C.TrustError, match="non-finite"):
+        C.TrustHead.load(tmp_path / "bad.json")
+
+
+def test_pipeline_applies_the_free_space_stage_to_the_chosen_pose(tmp_path):
+    """With a sensor the chosen pose's reported confidence is the stage's output at its violation; the
+    per-candidate confidences (the choice) stay the head's.
+    """
+    from deep_pe_ros.config import preset
+    from deep_pe_ros.data import load_pair
+    from deep_pe_ros.data.generate import generate
+    from deep_pe_ros.data.store import pair_paths
+    from deep_pe_ros.model.weights import default_weights_path
+    from deep_pe_ros.pipeline import Pipeline
+    from deep_pe_ros.structures import Cloud
+
+    generate("indoor", "test", 1, 7, tmp_path / "d", bin="hi", progress=False)
+    p = load_pair(pair_paths(tmp_path / "d", "*.npz")[0])
+    w = default_weights_path("indoor")
+    head = C.resolve_head("auto", w, "indoor")
+    head.vis_w, head.vis_b = np.array([1.0, -2.0]), -3.0            # a stage that always lowers it
+    path = head.save(tmp_path / "h.trust.json")
+    res = Pipeline(preset("indoor", calibration=str(path)), warmup=False).register(
+        Cloud(p["src"], sensor=p["sensor"]), Cloud(p["tgt"], sensor=p["sensor"]))
+    pick = int(np.where(res.shortlist == res.best)[0][0])
+    assert res.visibility is not None
+    assert res.confidence == pytest.approx(head.with_visibility(float(res.confidences[pick]), res.visibility))
+    assert res.confidence < res.confidences[pick]
+    assert res.failed == (res.confidence < 0.5 or res.gate)

@@ -106,6 +106,30 @@ def test_objects_are_smooth_closed_and_object_sized():
         assert np.median(np.linalg.norm(e, axis=-1)) < 0.004  # finely tessellated: millimetre-smooth
 
 
+def test_bump_relief_is_local_and_the_wave_relief_is_kept():
+    """Bumps displace the surface along its normals by about a millimetre, each only within three radii
+    of its centre (with few bumps most of the surface stays put); ``relief`` picks bumps or waves.
+    """
+    from deep_pe_ros.data.objects import surface_bumps, surface_detail, vertex_normals
+
+    V, F = icosphere(5)
+    V = V * 0.1
+    moved = surface_bumps(np.random.default_rng(0), V, F)
+    h = ((moved - V) * vertex_normals(V, F)).sum(1)
+    assert np.allclose(np.linalg.norm(np.cross(moved - V, vertex_normals(V, F)), axis=1), 0.0, atol=1e-9)
+    assert 2e-4 < h.std() < 3e-3                                        # millimetre relief everywhere
+    few = surface_bumps(np.random.default_rng(0), V, F, spacing=0.05)    # a handful of bumps
+    hf = np.abs(((few - V) * vertex_normals(V, F)).sum(1))
+    assert (hf > 1e-6).mean() < 0.5
+    a = make_object(np.random.default_rng(3), relief="waves")
+    rng = np.random.default_rng(3)
+    b = make_object(rng, relief="bumps")
+    assert a.vertices.shape == b.vertices.shape and not np.allclose(a.vertices, b.vertices)
+    assert surface_detail(np.random.default_rng(1), V, F, 0.0) is V
+    with pytest.raises(ValueError, match="relief"):
+        make_object(np.random.default_rng(0), relief="fractal")
+
+
 def _wall_scene(occluder: bool):
     mb = MeshBuilder()
     mb.quad(np.array([[-1.0, -1.0, 0.5], [1.0, -1.0, 0.5], [1.0, 1.0, 0.5], [-1.0, 1.0, 0.5]]))

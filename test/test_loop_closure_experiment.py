@@ -76,6 +76,30 @@ def test_true_loops_remove_drift_and_a_wrong_one_bends_the_map():
         assert _ape(kfs, poses) < 1.5 * fixed, robust
 
 
+def test_deep_pe_then_a_robust_graph_drops_the_verified_loop_the_graph_contradicts():
+    """A look-alike that Deep-PE accepted (confident, 6 m off) bends the plain graph; the Cauchy and GNC
+    graphs over the same verified loops drop it and keep every true one.
+    """
+    gt = _square()
+    kfs = _kfs(gt, _drifted(gt))
+    s = ex.Settings.for_kind("outdoor")
+    n = len(gt) // 2
+    cands, checks = [], []
+    for i in range(0, n, 5):
+        rel = np.linalg.inv(gt[i]) @ gt[n + i]
+        cands.append(ex.Candidate(n + i, i, "radius", rel, rel, 0.6, "true"))
+        checks.append(_check(reg_T=rel @ _pose(0.3, 0.0), fine_T=rel))       # ICP fixed the 0.3 m
+    rel = np.linalg.inv(gt[30]) @ gt[n + 10]
+    cands.append(ex.Candidate(n + 10, 30, "alias", rel @ _pose(6.0, 0.0), rel, 0.0, "aliased"))
+    checks.append(_check(reg_T=rel @ _pose(6.0, 0.0), fine_T=rel @ _pose(6.0, 0.0)))
+    res = ex.evaluate_policies(kfs, cands, checks, s, 0.5, 0.1, 0.3,
+                               ("deep_pe_fs", "deep_pe_cauchy", "deep_pe_gnc"))
+    assert res["deep_pe_fs"]["wrong"] == 1 and res["deep_pe_fs"]["recall"] == 1.0
+    for p in ("deep_pe_cauchy", "deep_pe_gnc"):
+        assert res[p]["wrong"] == 0 and res[p]["precision"] == 1.0 and res[p]["recall"] == 1.0, (p, res[p])
+        assert res[p]["ape_rmse_m"] < 0.5 * res["deep_pe_fs"]["ape_rmse_m"], p
+
+
 # ----------------------------------------------------------------------------------------- candidates
 def test_candidates_radius_in_odometry_and_aliases():
     gt = _square()
@@ -123,6 +147,15 @@ def test_policy_decisions():
     k = _check(failed=True, violation=0.3)
     assert d("deep_pe", k) and not d("deep_pe_fs", k)
     assert d("deep_pe_guess", _check(confidence=0.0)) and not d("deep_pe_guess", _check(hypothesis_confidence=0.4))
+    # Deep-PE then a robust graph: the same per-candidate decision as deep_pe_fs; every verified loop's
+    # pose is the ICP refinement of the registration (fine_T) when there is one.
+    for p in ("deep_pe_cauchy", "deep_pe_gnc"):
+        for k in (_check(), k, _check(confidence=0.2), _check(agrees=False)):
+            assert ex.decide(p, c, k, s, 0.5, 0.1)[0] == d("deep_pe_fs", k)
+    fine = _pose(0.1, 0.0)
+    for p in ("deep_pe", "deep_pe_fs", "deep_pe_cauchy", "inlier_gate"):
+        assert ex.decide(p, c, _check(fine_T=fine), s, 0.5, 0.1)[1] is fine
+        assert ex.decide(p, c, _check(), s, 0.5, 0.1)[1] is not fine
     alias = ex.Candidate(5, 0, "alias", np.eye(4), np.eye(4), 0, "aliased")
     assert d("oracle", _check()) and not ex.decide("oracle", alias, _check(), s, 0.5, 0.1)[0]
     acc, T = ex.decide("oracle", c, _check(), s, 0.5, 0.1)
@@ -209,7 +242,7 @@ class _AfterN:
 
 
 @pytest.mark.slow
-def test_experiment_on_a_short_street_loop_and_interrupt(street, tmp_path):
+def test_experiment_on_a_short_street_loop_interrupt_and_resume(street, tmp_path, monkeypatch):
     _, info = street
     res = ex.run_sequence(info["mcap"]["bag"], tmp_path / "full", limit=4, plots=True, progress=False)
     s = res.summary
@@ -224,6 +257,37 @@ def test_experiment_on_a_short_street_loop_and_interrupt(street, tmp_path):
     assert part.summary["interrupted"] and part.summary["candidates_checked"] == 2
     assert len((tmp_path / "part" / "candidates.csv").read_text().splitlines()) == 3
     assert json.loads((tmp_path / "part" / "summary.json").read_text())["interrupted"] is True
+    # --resume: the two rows on disk are kept (not verified again), the other two are verified, and the
+    # result equals the uninterrupted run's. A row that is not this run's candidate is verified again.
+    verified = []
+    real = ex.check_clouds
+
+    def counting(pipe, item):
+        verified.append(item[2].source)
+        return real(pipe, item)
+
+    monkeypatch.setattr(ex, "check_clouds", counting)
+    kept_rows = (tmp_path / "part" / "candidates.csv").read_text().splitlines()
+    again = ex.run_sequence(info["sqlite3"]["bag"], tmp_path / "part", plots=False, progress=False, limit=4,
+                            resume=True)
+    assert len(verified) == 2 and again.summary["candidates_checked"] == 4
+    rows2 = (tmp_path / "part" / "candidates.csv").read_text().splitlines()
+    assert rows2[:3] == kept_rows and len(rows2) == 5
+    assert again.summary["policies"] == s["policies"]
+    cols = ex.CANDIDATE_FIELDS.index("source_kf")
+    torn = rows2[:2] + [",".join(v if k != cols else "999" for k, v in enumerate(rows2[2].split(",")))]
+    (tmp_path / "part" / "candidates.csv").write_text("\n".join(torn) + "\n" + rows2[3][:40] + "\n")
+    verified.clear()
+    ex.run_sequence(info["sqlite3"]["bag"], tmp_path / "part", plots=False, progress=False, limit=4, resume=True)
+    assert len(verified) == 3          # the changed row and the torn one and the missing one
+    # Another verifier (here: another λ) reuses nothing.
+    verified.clear()
+    from deep_pe_ros.config import preset
+
+    world = ex._peek_world(info["sqlite3"]["bag"], "/points", "/gt_pose")
+    ex.run_sequence(info["sqlite3"]["bag"], tmp_path / "part", plots=False, progress=False, limit=4, resume=True,
+                    config=preset("outdoor", lambda_=0.6, **world.get("sensor", {})))
+    assert len(verified) == 4
 
 
 # ----------------------------------------------------------------------------------------- online == offline

@@ -17,4 +17,4 @@ make_bag rooms_s1 indoor 1 mcap
 make_bag cal_street_s10 outdoor 10 mcap
 make_bag cal_rooms_s10 indoor 10 mcap
 .venv/bin/deep-pe loop-closure "$BAGS/street_s0" "$BAGS/street_s1" "$BAGS/rooms_s0" "$BAGS/rooms_s1" \
-    --calibration-bags "$BAGS/cal_street_s10" "$BAGS/cal_rooms_s10" --out "$OUT/out" --no-progress
+    --calibration-bags "$BAGS/cal_street_s10" "$BAGS/cal_rooms_s10" --out "$OUT/out" --no-progress --resume

@@ -280,7 +280,8 @@ class ObjectParams:
     scanner: TriangulationScanner = field(default_factory=TriangulationScanner)
     size: tuple = (0.08, 0.30)           # largest extent of the object (m)
     plate: float = 0.3                   # probability of a flat base plate (turntable stand)
-    detail: tuple = (0.0003, 0.002)      # rms of the millimetre surface relief (m), drawn per object
+    detail: tuple = (0.0003, 0.002)      # rms of the millimetre surface relief (m, ``waves``), drawn per object
+    relief: str = "bumps"                # bumps (scattered, non-repeating) | waves (before 2026-12-16)
     az_step_deg: tuple = (15.0, 40.0)    # turntable step, drawn per object
     elevation_deg: tuple = (-20.0, 50.0)
     rings: tuple = (1, 2)                # elevation rings per object (inclusive range)
@@ -299,7 +300,7 @@ class ObjectParams:
 
 def _object_scans(scene_seed: int, rng: np.random.Generator, params: ObjectParams, index: int):
     """One object and its turntable scans: (object, baseline, list of scan dicts)."""
-    obj = make_object(rng, params.size, params.plate, params.detail)
+    obj = make_object(rng, params.size, params.plate, params.detail, params.relief)
     scene = raycasting_scene(obj.vertices, obj.triangles)
     scanner = params.scanner
     baseline = float(rng.uniform(*scanner.baseline))  # one device per object

@@ -38,7 +38,8 @@ TRUE_OVERLAP = 0.3
 CAUCHY_K = 3.0          # Cauchy kernel width in whitened units (about the 95 % chi2 radius of 6 dof)
 CHI2_6_99 = 16.81       # a robust back end "kept" a loop whose whitened squared residual stays below this
 POLICIES = ("odometry", "accept_all", "icp_gate", "inlier_gate", "deep_pe", "deep_pe_fs", "deep_pe_guess",
-            "robust_cauchy", "gnc", "oracle")
+            "robust_cauchy", "gnc", "deep_pe_cauchy", "deep_pe_gnc", "oracle")
+ROBUST = {"robust_cauchy": "cauchy", "gnc": "gnc", "deep_pe_cauchy": "cauchy", "deep_pe_gnc": "gnc"}
 POLICY_TEXT = {
     "odometry": "no loops (KISS-ICP only)",
     "accept_all": "accept every candidate, ICP pose",
@@ -49,6 +50,8 @@ POLICY_TEXT = {
     "deep_pe_guess": "Deep-PE score of the guess itself (~/hypothesis_confidence) >= lambda",
     "robust_cauchy": "every candidate (ICP pose) into the graph with a Cauchy kernel",
     "gnc": "every candidate (ICP pose) into the graph, GNC with truncated least squares",
+    "deep_pe_cauchy": "the loops deep_pe_fs accepts (registration pose) into the graph with a Cauchy kernel",
+    "deep_pe_gnc": "the loops deep_pe_fs accepts (registration pose) into the graph, GNC with truncated least squares",
     "oracle": "exactly the true candidates, ground-truth pose (the ceiling)",
 }
 CANDIDATE_FIELDS = (["candidate", "source_kf", "target_kf", "source_scan", "target_scan", "origin", "label",
@@ -57,7 +60,8 @@ CANDIDATE_FIELDS = (["candidate", "source_kf", "target_kf", "source_scan", "targ
                      "confidence", "failed", "reason", "violation", "hypothesis_confidence", "inliers",
                      "correspondences", "reg_rre_deg", "reg_rte_m", "agrees", "time_ms"]
                     + [f"reg_t{i}{j}" for i in range(4) for j in range(4)]
-                    + [f"icp_t{i}{j}" for i in range(4) for j in range(4)])
+                    + [f"icp_t{i}{j}" for i in range(4) for j in range(4)]
+                    + ["fine_rre_deg", "fine_rte_m"] + [f"fine_t{i}{j}" for i in range(4) for j in range(4)])
 
 
 # ============================================================================================= settings
@@ -329,6 +333,12 @@ class Check:
     correspondences: int
     agrees: bool
     time_ms: float
+    fine_T: Optional[np.ndarray] = None    # ICP from the registration's pose (the loop edge of a verified loop)
+
+    @property
+    def loop_T(self) -> np.ndarray:
+        """The pose a registration-verified loop adds: FPFH + SC2-PCR find the basin, ICP the exact pose."""
+        return self.reg_T if self.fine_T is None else self.fine_T
 
 
 def icp_from_guess(src: np.ndarray, tgt: np.ndarray, guess: np.ndarray, voxel: float):
@@ -372,9 +382,12 @@ def check_clouds(pipe, item) -> Check:
     _, hyp_conf, res = pipe.verify(Cloud(points=src), Cloud(points=tgt), c.guess)
     conf = float(res.confidence) if res.confidence is not None else 0.0
     inliers = int(round(res.inlier_fraction * res.num_correspondences)) if res.best >= 0 else 0
+    # Keypoint correspondences put the pose in the right basin but leave a few degrees of error on
+    # drifted submaps; the loop edge a pose graph gets is the dense ICP from there (as from the guess).
+    fine_T = icp_from_guess(src, tgt, res.transform, pipe.config.voxel_size)[0] if res.best >= 0 else None
     return Check(icp_T, fit, rmse, np.asarray(res.transform), conf, bool(res.failed), res.reason, res.visibility,
                  float(hyp_conf or 0.0), inliers, int(res.num_correspondences),
-                 res.best >= 0 and agrees_with(res.transform, c.guess, s), (time.perf_counter() - t0) * 1e3)
+                 res.best >= 0 and agrees_with(res.transform, c.guess, s), (time.perf_counter() - t0) * 1e3, fine_T)
 
 
 def decide(policy: str, c: Candidate, k: Check, s: Settings, lam: float, max_violation: float):
@@ -388,15 +401,15 @@ def decide(policy: str, c: Candidate, k: Check, s: Settings, lam: float, max_vio
     if policy == "icp_gate":
         return k.icp_fitness >= s.icp_fitness and k.icp_rmse <= s.icp_rmse, k.icp_T
     if policy == "inlier_gate":
-        return k.agrees and k.inliers >= s.min_inliers, k.reg_T
+        return k.agrees and k.inliers >= s.min_inliers, k.loop_T
     confident = k.agrees and k.confidence >= lam
     if policy == "deep_pe":
-        return confident, k.reg_T
-    if policy == "deep_pe_fs":
+        return confident, k.loop_T
+    if policy in ("deep_pe_fs", "deep_pe_cauchy", "deep_pe_gnc"):   # the last two: then a robust graph
         fs_ok = k.violation is None or max_violation <= 0 or k.violation <= max_violation
-        return confident and fs_ok and not k.failed, k.reg_T
+        return confident and fs_ok and not k.failed, k.loop_T
     if policy == "deep_pe_guess":
-        return k.hypothesis_confidence >= lam, (k.reg_T if k.agrees else k.icp_T)
+        return k.hypothesis_confidence >= lam, (k.loop_T if k.agrees else k.icp_T)
     raise ValueError(f"policy: unknown {policy!r}")
 
 
@@ -503,7 +516,50 @@ def _cand_row(i: int, c: Candidate, k: Check, kfs: List[Keyframe]) -> list:
              _fmt(i_rre), _fmt(i_rte), _fmt(k.confidence), int(k.failed), k.reason, _fmt(k.violation),
              _fmt(k.hypothesis_confidence), k.inliers, k.correspondences, _fmt(r_rre), _fmt(r_rte), int(k.agrees),
              _fmt(k.time_ms, "{:.1f}")]
-            + [f"{v:.9g}" for v in k.reg_T.ravel()] + [f"{v:.9g}" for v in k.icp_T.ravel()])
+            + [f"{v:.9g}" for v in k.reg_T.ravel()] + [f"{v:.9g}" for v in k.icp_T.ravel()]
+            + ([_fmt(v) for v in pose_errors(k.fine_T, c.T_gt)] + [f"{v:.9g}" for v in k.fine_T.ravel()]
+               if k.fine_T is not None else [""] * 18))
+
+
+def verifier_identity(cfg) -> str:
+    """Digest of everything a candidate's check depends on besides the clouds: the configuration, the
+    Deep-PE weights file and its trust head. ``--resume`` reuses rows only under the same digest.
+    """
+    import hashlib
+
+    from ..confidence import resolve_head
+    from ..model.weights import default_weights_path
+
+    h = hashlib.sha256(repr(cfg).encode())
+    if cfg.evaluator == "deep_pe":
+        w = Path(cfg.weights) if cfg.weights else default_weights_path(cfg.preset)
+        h.update(w.read_bytes() if w.exists() else str(w).encode())
+        head = resolve_head(cfg.calibration, w, cfg.preset)
+        h.update(json.dumps(head.to_dict() if head is not None else None, sort_keys=True).encode())
+    return h.hexdigest()
+
+
+def reusable_rows(path: Path, cands: List[Candidate], kfs: List[Keyframe]) -> Dict[int, Check]:
+    """Checks of an earlier run's candidates.csv, by row, where the row is this run's candidate (same keyframes,
+    scans, origin and label; odometry and proposals are deterministic, so a rerun on the same bag matches).
+    """
+    if not path.exists():
+        return {}
+    with open(path, newline="") as fh:
+        rows = list(csv.DictReader(fh))
+    out: Dict[int, Check] = {}
+    for r in rows:
+        try:
+            i = int(r["candidate"])
+            c = cands[i]
+            same = (int(r["source_kf"]), int(r["target_kf"]), int(r["source_scan"]), int(r["target_scan"]),
+                    r["origin"], r["label"]) == (c.source, c.target, kfs[c.source].scan, kfs[c.target].scan,
+                                                 c.origin, c.label)
+            if same:
+                out[i] = check_from_row(r)
+        except (KeyError, ValueError, IndexError, TypeError):
+            continue                                  # a torn last row (Ctrl-C) or another run's file
+    return out
 
 
 def check_from_row(r: dict) -> Check:
@@ -512,11 +568,13 @@ def check_from_row(r: dict) -> Check:
         return float(r[key]) if r[key] != "" else float("nan")
 
     reg_T = np.array([float(r[f"reg_t{i}{j}"]) for i in range(4) for j in range(4)]).reshape(4, 4)
+    fine = [r[f"fine_t{i}{j}"] for i in range(4) for j in range(4)]    # KeyError: a file from before ICP edges
+    fine_T = None if "" in fine else np.array([float(v) for v in fine]).reshape(4, 4)
     icp_T = np.array([float(r[f"icp_t{i}{j}"]) for i in range(4) for j in range(4)]).reshape(4, 4)
     v = r["violation"]
     return Check(icp_T, f("icp_fitness"), f("icp_rmse"), reg_T, f("confidence"), bool(int(r["failed"])), r["reason"],
                  None if v == "" else float(v), f("hypothesis_confidence"), int(r["inliers"]),
-                 int(r["correspondences"]), bool(int(r["agrees"])), f("time_ms"))
+                 int(r["correspondences"]), bool(int(r["agrees"])), f("time_ms"), fine_T)
 
 
 def evaluate_policies(kfs: List[Keyframe], cands: List[Candidate], checks: List[Check], s: Settings, lam: float,
@@ -533,7 +591,7 @@ def evaluate_policies(kfs: List[Keyframe], cands: List[Candidate], checks: List[
             if acc:
                 loops.append((c.source, c.target, T))
                 used.append(c)
-        robust = {"robust_cauchy": "cauchy", "gnc": "gnc"}.get(policy, "")
+        robust = ROBUST.get(policy, "")
         poses, w = optimize(kfs, loops, s, robust)
         kept = w > 0.5              # what a robust back end effectively accepted
         correct = [loop_correct(T, c, s.kind, voxel) for (_, _, T), c in zip(loops, used)]
@@ -578,10 +636,13 @@ def run_sequence(bag: PathLike, out: PathLike, topic: str = "/points", gt_topic:
                  settings: Optional[Settings] = None, config=None, kind: Optional[str] = None,
                  progress: Optional[bool] = None, plots: bool = True, limit: Optional[int] = None,
                  seed: int = 0, interrupt: Optional[_Interrupt] = None, workers: Optional[int] = None,
-                 address: Optional[str] = None) -> RunResult:
+                 address: Optional[str] = None, resume: bool = False) -> RunResult:
     """The whole experiment on one bag; writes OUT/candidates.csv (row by row), policies.csv, summary.json.
 
-    ``workers`` / ``address``: verify the candidates on Ray (see ``deep_pe_ros.parallel``).
+    ``workers`` / ``address``: verify the candidates on Ray (see ``deep_pe_ros.parallel``). ``resume``:
+    keep the rows of an existing OUT/candidates.csv that belong to this run's candidates (see
+    :func:`reusable_rows`) and were checked by the same verifier (``verifier_identity``, in
+    OUT/verifier.txt), and verify only the others, e.g. after Ctrl-C or to re-decide new policies.
     """
     from tqdm import tqdm
 
@@ -608,6 +669,10 @@ def run_sequence(bag: PathLike, out: PathLike, topic: str = "/points", gt_topic:
     if limit is not None:
         cands = cands[:limit]
     checks: List[Check] = []
+    ident = verifier_identity(cfg)
+    same_verifier = (out / "verifier.txt").exists() and (out / "verifier.txt").read_text().strip() == ident
+    prior = reusable_rows(out / "candidates.csv", cands, kfs) if resume and same_verifier else {}
+    (out / "verifier.txt").write_text(ident + "\n")
     intr = interrupt or _Interrupt()
     # One task per candidate: serial in this process by default, on Ray workers (each builds its
     # Pipeline once) with ``workers`` / ``address``. Only this process writes, rows in candidate order.
@@ -615,6 +680,8 @@ def run_sequence(bag: PathLike, out: PathLike, topic: str = "/points", gt_topic:
         for i, c in enumerate(cands):
             if intr.hit:
                 return
+            if i in prior:
+                continue
             yield str(i), (kfs[c.source].cloud, kfs[c.target].cloud, c, s)
 
     with Engine(partial(Pipeline, cfg), check_clouds, workers=workers, address=address) as eng, \
@@ -622,18 +689,24 @@ def run_sequence(bag: PathLike, out: PathLike, topic: str = "/points", gt_topic:
         w = csv.writer(fh)
         w.writerow(CANDIDATE_FIELDS)
         fh.flush()
-        done: Dict[int, Check] = {}
-        bar = tqdm(total=len(cands), desc=f"verify {seq.name}", unit="cand", disable=_no_bar(progress), leave=False)
+        done: Dict[int, Check] = dict(prior)
+        bar = tqdm(total=len(cands), initial=len(prior), desc=f"verify {seq.name}", unit="cand",
+                   disable=_no_bar(progress), leave=False)
+
+        def write_prefix():                          # the finished prefix, in candidate order
+            while len(checks) in done:
+                i = len(checks)
+                checks.append(done.pop(i))
+                w.writerow(_cand_row(i, cands[i], checks[-1], kfs))
+                fh.flush()
+
+        write_prefix()
         for key, k in eng.imap(items()):
             if isinstance(k, TaskError):
                 raise RuntimeError(f"candidate {key}: {k.message}")
             done[int(key)] = k
             bar.update(1)
-            while len(checks) in done:              # write the finished prefix, in candidate order
-                i = len(checks)
-                checks.append(done.pop(i))
-                w.writerow(_cand_row(i, cands[i], checks[-1], kfs))
-                fh.flush()
+            write_prefix()
         bar.close()
     engine = eng.info()
     res = evaluate_policies(kfs, cands, checks, s, cfg.lambda_, cfg.max_violation, cfg.voxel_size)
@@ -702,7 +775,7 @@ def fit_gates(items: List[Tuple[Candidate, Check]], kind: str, voxel: float) -> 
 
     true = np.array([c.label == "true" for c, _ in items])
     icp_ok = np.array([loop_correct(k.icp_T, c, kind, voxel) for c, k in items])
-    reg_ok = np.array([k.agrees and loop_correct(k.reg_T, c, kind, voxel) for c, k in items])
+    reg_ok = np.array([k.agrees and loop_correct(k.loop_T, c, kind, voxel) for c, k in items])
     fit = np.array([k.icp_fitness for _, k in items])
     rmse = np.array([k.icp_rmse for _, k in items])
     inl = np.array([k.inliers if k.agrees else -1 for _, k in items], dtype=np.float64)
@@ -732,6 +805,8 @@ def add_cli(sub) -> None:
     p.add_argument("--device", choices=("auto", "cpu", "cuda"), help="torch device")
     p.add_argument("--limit", type=int, help="check at most N candidates per bag")
     p.add_argument("--no-plots", action="store_true", help="skip trajectories.png")
+    p.add_argument("--resume", action="store_true", help="keep the rows of OUT/NAME/candidates.csv that belong to "
+                   "this run's candidates and verify only the rest (after Ctrl-C, or to re-decide the policies)")
     p.add_argument("--progress", dest="progress", action="store_true", default=None, help="force progress bars")
     p.add_argument("--no-progress", dest="progress", action="store_false", help="no progress bars")
     from ..parallel import add_cli_args
@@ -750,7 +825,7 @@ def run_experiment(bags_: Sequence[PathLike], out: PathLike, calibration_bags: S
                    topic: str = "/points", gt_topic: str = "/gt_pose", kind: Optional[str] = None,
                    lam: Optional[float] = None, device: Optional[str] = None, limit: Optional[int] = None,
                    plots: bool = True, progress: Optional[bool] = None, workers: Optional[int] = None,
-                   address: Optional[str] = None) -> dict:
+                   address: Optional[str] = None, resume: bool = False) -> dict:
     """Calibrate the gates on ``calibration_bags``, run every bag, write the report; returns its summary."""
     from .report import totals, write_report
 
@@ -768,7 +843,7 @@ def run_experiment(bags_: Sequence[PathLike], out: PathLike, calibration_bags: S
             if intr.hit:
                 break
             r = _run_one(b, out / "calibration" / Path(b).name.replace(".", "_"), topic, gt_topic, kind, lam, device,
-                         None, limit, False, progress, intr, workers, address)
+                         None, limit, False, progress, intr, workers, address, resume)
             cal.setdefault(r.kind, []).extend(r.rows)
         for k, items in cal.items():
             gates[k] = fit_gates(items, k, 0.05 if k == "indoor" else 0.3)
@@ -778,7 +853,7 @@ def run_experiment(bags_: Sequence[PathLike], out: PathLike, calibration_bags: S
             if intr.hit:
                 break
             r = _run_one(b, out / Path(b).name.replace(".", "_"), topic, gt_topic, kind, lam, device, gates, limit,
-                         plots, progress, intr, workers, address)
+                         plots, progress, intr, workers, address, resume)
             summaries.append(r.summary)
             print(_line(r.summary), flush=True)
     report = {"sequences": [s["name"] for s in summaries], "gates": gates, "interrupted": intr.hit,
@@ -792,14 +867,14 @@ def run_experiment(bags_: Sequence[PathLike], out: PathLike, calibration_bags: S
 
 
 def _run_one(bag, out, topic, gt_topic, kind, lam, device, gates, limit, plots, progress, intr, workers=None,
-             address=None) -> RunResult:
+             address=None, resume=False) -> RunResult:
     seq_world = _peek_world(bag, topic, gt_topic)
     k = kind or seq_world.get("kind") or "outdoor"
     s = Settings.for_kind(k, **((gates or {}).get(k) and {kk: vv for kk, vv in gates[k].items()
                                                           if kk != "fitted_on"} or {}))
     cfg = _config_for(k, seq_world, lam, device)
     return run_sequence(bag, out, topic, gt_topic, s, cfg, k, progress, plots, limit, interrupt=intr, workers=workers,
-                        address=address)
+                        address=address, resume=resume)
 
 
 def _peek_world(bag, topic, gt_topic) -> dict:
@@ -836,7 +911,8 @@ def run_cli(args) -> int:
 
     check_args(args)                       # a bad --workers, or no Ray, is one line before any work
     rep = run_experiment(args.bags, args.out, args.calibration_bags, args.topic, args.gt_topic, args.kind, args.lam,
-                         args.device, args.limit, not args.no_plots, args.progress, args.workers, args.ray_address)
+                         args.device, args.limit, not args.no_plots, args.progress, args.workers, args.ray_address,
+                         args.resume)
     print(f"wrote {args.out}/report.md, policies.csv, summary.json" + (" [INTERRUPTED]" if rep["interrupted"] else ""))
     return 130 if rep["interrupted"] else 0
 

@@ -117,5 +117,8 @@ class DeepPEEvaluator(Evaluator):
         return Scores(score=calibrated, confidence=calibrated.copy(), timings_ms=timings, raw_confidence=conf,
                       support=cues.support)
 
+    def chosen_confidence(self, confidence: float, violation: float | None) -> float:
+        return confidence if self.head is None else self.head.with_visibility(confidence, violation)
+
 
 __all__ = ["DeepPEEvaluator", "WeightsError"]
