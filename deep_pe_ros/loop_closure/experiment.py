@@ -539,7 +539,7 @@ def verifier_identity(cfg) -> str:
     return h.hexdigest()
 
 
-def reusable_rows(path: Path, cands: List[Candidate], kfs: List[Keyframe]) -> Dict[int, Check]:
+def reusable_rows(path: Path, cands: List[Candidate], kfs: List[Keyframe]) -> Dict[int, Tuple[Check, list]]:
     """Checks of an earlier run's candidates.csv, by row, where the row is this run's candidate (same keyframes,
     scans, origin and label; odometry and proposals are deterministic, so a rerun on the same bag matches).
     """
@@ -547,7 +547,7 @@ def reusable_rows(path: Path, cands: List[Candidate], kfs: List[Keyframe]) -> Di
         return {}
     with open(path, newline="") as fh:
         rows = list(csv.DictReader(fh))
-    out: Dict[int, Check] = {}
+    out: Dict[int, Tuple[Check, list]] = {}      # row → (its Check, its text as written, kept verbatim)
     for r in rows:
         try:
             i = int(r["candidate"])
@@ -556,7 +556,7 @@ def reusable_rows(path: Path, cands: List[Candidate], kfs: List[Keyframe]) -> Di
                     r["origin"], r["label"]) == (c.source, c.target, kfs[c.source].scan, kfs[c.target].scan,
                                                  c.origin, c.label)
             if same:
-                out[i] = check_from_row(r)
+                out[i] = (check_from_row(r), [r[f] for f in CANDIDATE_FIELDS])
         except (KeyError, ValueError, IndexError, TypeError):
             continue                                  # a torn last row (Ctrl-C) or another run's file
     return out
@@ -689,7 +689,7 @@ def run_sequence(bag: PathLike, out: PathLike, topic: str = "/points", gt_topic:
         w = csv.writer(fh)
         w.writerow(CANDIDATE_FIELDS)
         fh.flush()
-        done: Dict[int, Check] = dict(prior)
+        done: Dict[int, Check] = {i: k for i, (k, _) in prior.items()}
         bar = tqdm(total=len(cands), initial=len(prior), desc=f"verify {seq.name}", unit="cand",
                    disable=_no_bar(progress), leave=False)
 
@@ -697,7 +697,7 @@ def run_sequence(bag: PathLike, out: PathLike, topic: str = "/points", gt_topic:
             while len(checks) in done:
                 i = len(checks)
                 checks.append(done.pop(i))
-                w.writerow(_cand_row(i, cands[i], checks[-1], kfs))
+                w.writerow(prior[i][1] if i in prior else _cand_row(i, cands[i], checks[-1], kfs))
                 fh.flush()
 
         write_prefix()
