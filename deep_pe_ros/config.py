@@ -86,6 +86,9 @@ class Config:
     visibility_symmetric: bool = True   # also test the target against the source's image (inverse pose)
     fsv_weight: float = 100.0           # fsv score = ln(CC) - fsv_weight * violation, i.e. CC * exp(-w v)
     max_violation: float = 0.0          # fail a pose whose free-space violation share exceeds it (0 = off)
+    # with a sensor and a trust head's free-space stage: the m most confident candidates are refined and
+    # tested for violation, and the most confident after that test wins (1 = only the first is tested)
+    free_space_rerank: int = 4
     # --- explicit metre overrides (0 = derive from voxel_size) ----------------------------------
     d_thr_m: float = 0.0
     inlier_threshold_m: float = 0.0
@@ -209,6 +212,7 @@ class Config:
         need(self.visibility_points >= 0, "visibility_points", "must be >= 0 (0 = all)")
         need(self.fsv_weight >= 0, "fsv_weight", "must be >= 0")
         need(0.0 <= self.max_violation <= 1.0, "max_violation", "must be in [0, 1] (0 = off)")
+        need(1 <= self.free_space_rerank <= 64, "free_space_rerank", "must be in [1, 64] (1 = off)")
         if self.sensor_model in ("pinhole", "spherical"):
             from .visibility import SensorError, sensor_from_dict
 

@@ -47,6 +47,8 @@ class Evaluator:
     def score(self, candidates: Candidates, ctx: PairContext) -> Scores:  # pragma: no cover - interface
         raise NotImplementedError
 
+    has_free_space_stage = False     # chosen_confidence uses the violation (the pipeline may re-rank by it)
+
     def chosen_confidence(self, confidence: float, violation: Optional[float]) -> float:
         """The chosen, refined pose's confidence once its free-space violation is known (None: no sensor)."""
         return confidence

@@ -116,18 +116,29 @@ def select(prep: Prepared, evaluator: Evaluator, config: Optional[Config] = None
     for stage, ms in scores.timings_ms.items():
         timings[f"evaluation.{stage}"] = float(ms)    # e.g. Deep-PE's extract / encode / score
     order = np.lexsort((np.arange(len(sl)), -scores.score))     # ties → higher-CC (earlier) candidate
-    pick = int(order[0])
-    best = int(sl[pick])
     timings["evaluation"] = _ms(t0)
+
+    def refined(j: int) -> np.ndarray:
+        T0 = scores.refined[j] if scores.refined is not None else prep.candidates.T[int(sl[j])]
+        return sc2pcr.refine(T0, ctx.corr.P, ctx.corr.Q, cfg.refine_threshold, cfg.refine_iters)
+
     t0 = time.perf_counter()
-    T0 = scores.refined[pick] if scores.refined is not None else prep.candidates.T[best]
-    T = sc2pcr.refine(T0, ctx.corr.P, ctx.corr.Q, cfg.refine_threshold, cfg.refine_iters)
-    r = np.linalg.norm(ctx.corr.P.astype(np.float64) @ T[:3, :3].T + T[:3, 3] - ctx.corr.Q, axis=1)
-    inliers = int((r < cfg.inlier_threshold).sum())
+    m = cfg.free_space_rerank if evaluator.has_free_space_stage else 1
+    top = [int(j) for j in order[:m]]
+    poses = [refined(j) for j in top]
     timings["refine"] = _ms(t0)
     t0 = time.perf_counter()
-    violation = chosen_violation(ctx, cfg, T)
+    viols = free_space_violations(ctx, cfg, np.stack(poses))
     timings["visibility"] = _ms(t0)
+    k = 0
+    if viols is not None and len(top) > 1:      # the free-space stage may prefer a less confident candidate
+        after = [evaluator.chosen_confidence(float(scores.confidence[j]), v) for j, v in zip(top, viols)]
+        k = int(np.argmax(after))                # first maximum: ties keep the head's order
+    pick, T = top[k], poses[k]
+    best = int(sl[pick])
+    violation = None if viols is None else float(viols[k])
+    r = np.linalg.norm(ctx.corr.P.astype(np.float64) @ T[:3, :3].T + T[:3, 3] - ctx.corr.Q, axis=1)
+    inliers = int((r < cfg.inlier_threshold).sum())
     conf = None
     reason = ""
     raw = float(scores.raw_confidence[pick]) if scores.raw_confidence is not None else None
@@ -153,14 +164,14 @@ def select(prep: Prepared, evaluator: Evaluator, config: Optional[Config] = None
                   raw_confidence=raw, support=support, gate=bool(gates))
 
 
-def chosen_violation(ctx: PairContext, cfg: Config, T: np.ndarray) -> Optional[float]:
-    """Free-space violation share of pose T when a sensor model is known (else None)."""
+def free_space_violations(ctx: PairContext, cfg: Config, T: np.ndarray) -> Optional[np.ndarray]:
+    """Free-space violation shares of poses T (n×4×4) when a sensor model is known (else None)."""
     from . import visibility  # torch at import: not before a pair needs it (cheap CLI start-up)
 
     pv = visibility.from_config(ctx, cfg)
     if pv is None:
         return None
-    return float(pv.statistics(T[None, :3, :3], T[None, :3, 3], cfg.visibility_margin).violation[0])
+    return np.asarray(pv.statistics(T[:, :3, :3], T[:, :3, 3], cfg.visibility_margin).violation, np.float64)
 
 
 class Pipeline:

@@ -266,9 +266,12 @@ def test_manifest_order_limit_and_pairs_glob(tmp_path, monkeypatch):
 
 
 def test_extra_row_head_per_preset():
-    """An extra row can name one trust head per preset (mixed indoor / outdoor sets)."""
-    h = runner_mod.head_for_preset
+    """An extra row can name weights and a trust head per preset (mixed indoor / outdoor sets)."""
+    def h(spec, name):
+        return runner_mod.for_preset(spec, name, "auto")
+
     assert h("indoor:a.json,outdoor:b.json", "outdoor") == "b.json"
     assert h("indoor:a.json,outdoor:b.json", "indoor") == "a.json"
     assert h("indoor:a.json", "object") == "auto"                  # unnamed preset: its shipped head
     assert h("none", "indoor") == "none" and h("x.trust.json", "outdoor") == "x.trust.json" and h("", "indoor") == ""
+    assert runner_mod.for_preset("object:ft.pt", "outdoor", "") == ""   # weights: unnamed preset = shipped

@@ -159,3 +159,43 @@ def test_shipped_visibility_weights_use_the_pair_sensor(pairs):
     f = pipe.evaluator.model.visibility_features(geom, T[None, :3, :3], T[None, :3, 3])
     assert float(f[0, 2]) > 0.05                    # source coarse points observable in the target image
     assert float(f[0, 0]) < 0.2                     # and barely violating at the true pose
+
+
+class _FreeSpaceJudge:
+    """A stand-in evaluator: confidences as given, and a free-space stage that punishes violation."""
+
+    name = "judge"
+    has_confidence = True
+    has_free_space_stage = True
+
+    def __init__(self, conf):
+        self.conf = np.asarray(conf, np.float64)
+
+    def score(self, candidates, ctx):
+        from deep_pe_ros.structures import Scores
+
+        return Scores(score=self.conf.copy(), confidence=self.conf.copy())
+
+    def chosen_confidence(self, confidence, violation):
+        return confidence if violation is None else max(0.0, confidence - 10.0 * violation)
+
+
+@pytest.mark.parametrize("rerank", [1, 2])
+def test_free_space_rerank_prefers_the_less_confident_pose_that_does_not_violate(pairs, rerank):
+    """The head's favourite (30° off: it would have been seen in free space) loses to the second one
+    (the true pose) when the two most confident are tested; with free_space_rerank 1 it wins.
+    """
+    from deep_pe_ros.pipeline import Prepared, select
+    from deep_pe_ros.structures import Candidates
+
+    p, cfg, prep = _prepared(pairs["indoor"][0])
+    T = p["T"]
+    wrong = make_T(rotation_about(np.array([0.0, 1.0, 0.0]), np.deg2rad(30.0)), np.zeros(3)) @ T
+    cands = Candidates.from_transforms(np.stack([wrong, T]))
+    two = Prepared(ctx=prep.ctx, candidates=cands, cc=np.array([20.0, 10.0]), timings_ms={})
+    cfg = cfg.replace(delta=1.0, free_space_rerank=rerank)
+    res = select(two, _FreeSpaceJudge([0.9, 0.8]), cfg)
+    if rerank == 1:
+        assert res.best == 0 and res.visibility > 0.05 and res.confidence < 0.5
+    else:
+        assert res.best == 1 and res.visibility < 0.005 and res.confidence == pytest.approx(0.8, abs=0.05)

@@ -8,6 +8,9 @@ its surface, design note §12.7) is evidence the head never had. This fits the s
 
 For every pair: the pipeline with the preset of its kind and the head *without* its free-space stage,
 then (chosen pose's confidence, its violation, is it correct). Pairs with overlap < 5 % count as wrong.
+The stage also decides the choice (``free_space_rerank``: the most confident candidates are tested and
+the most confident after the test wins), so a second pass registers again with the first pass's stage
+and refits on what that pipeline chooses (``--passes``, as fit.py calibrates on its own choice).
 Generated data only (a path with a ``real`` folder is refused); the sets are written into the head's
 ``meta.visibility``. Rows are cached (``--cache``), so a refit does not re-register.
 
@@ -38,15 +41,14 @@ from deep_pe_ros.structures import Cloud
 NO_OVERLAP = 0.05
 
 
-def collect(dirs, weights: str, head_path: Path, cache: Path) -> list:
-    """One row per pair: set, pair, kind, overlap, confidence (head, no free-space stage), violation, correct."""
+def collect(dirs, weights: str, head: TrustHead, cache: Path) -> list:
+    """One row per pair: set, pair, kind, overlap, the chosen candidate's head confidence (before the
+    free-space stage), its violation, correct. ``head`` (with or without a stage) is the pipeline's."""
     rows = {}
     if cache.exists():
         for line in cache.read_text().splitlines():
             r = json.loads(line)
             rows[(r["set"], r["pair"])] = r
-    head = TrustHead.load(head_path)
-    head.vis_w = None                           # fit on the confidence before this stage
     cache.parent.mkdir(parents=True, exist_ok=True)
     with tempfile.TemporaryDirectory() as tmp:
         bare = head.save(Path(tmp) / "head.trust.json")
@@ -67,8 +69,10 @@ def collect(dirs, weights: str, head_path: Path, cache: Path) -> list:
                 res = pipes[key].register(Cloud(p["src"], sensor=sensor), Cloud(p["tgt"], sensor=sensor))
                 ok = bool(is_success(res.transform[None], p["T"], kind, voxel=cfg.voxel_size)[0]) and \
                     float(p["overlap"]) >= NO_OVERLAP and res.best >= 0
+                pick = np.flatnonzero(res.shortlist == res.best)
+                before = float(res.confidences[pick[0]]) if len(pick) and res.confidences is not None else None
                 r = {"set": set_name, "pair": f.stem, "kind": kind, "overlap": float(p["overlap"]),
-                     "confidence": res.confidence, "violation": res.visibility, "correct": ok,
+                     "confidence": before, "reported": res.confidence, "violation": res.visibility, "correct": ok,
                      "gate": bool(res.gate)}
                 rows[(set_name, f.stem)] = r
                 fh.write(json.dumps(r) + "\n")
@@ -91,25 +95,34 @@ def main(argv=None) -> int:
     ap.add_argument("--cache", required=True, help="JSON-lines file of the per-pair rows")
     ap.add_argument("--out")
     ap.add_argument("--l2", type=float, default=1e-2)
+    ap.add_argument("--passes", type=int, default=2, help="fit, then register again with the fitted stage "
+                    "choosing and refit, this many times in all (default 2)")
     args = ap.parse_args(argv)
     for d in args.data:
         if "real" in Path(d).resolve().as_posix().split("/"):
             raise SystemExit(f"fit_visibility: {d} looks like real data; fit on generated sets only")
     warnings.simplefilter("ignore")
-    rows = [r for r in collect(args.data, args.weights, Path(args.head), Path(args.cache))
-            if r["violation"] is not None and r["confidence"] is not None]
-    if not rows:
-        raise SystemExit("fit_visibility: no pair has a sensor model (nothing to fit)")
-    conf = np.array([r["confidence"] for r in rows])
-    vio = np.array([r["violation"] for r in rows])
-    y = np.array([r["correct"] for r in rows])
-    X = visibility_matrix(conf, vio)
-    w, b = fit_logistic(X, y, l2=args.l2, signs=VISIBILITY_SIGNS)
     head = TrustHead.load(args.head)
-    head.vis_w, head.vis_b = w, b
+    head.vis_w = None                           # pass 1: the head's own choice, no stage
+    passes = []
+    for k in range(max(1, args.passes)):
+        cache = Path(args.cache)
+        cache = cache.with_name(f"{cache.stem}.pass{k + 1}{cache.suffix}")
+        rows = [r for r in collect(args.data, args.weights, head, cache)
+                if r["violation"] is not None and r["confidence"] is not None]
+        if not rows:
+            raise SystemExit("fit_visibility: no pair has a sensor model (nothing to fit)")
+        conf = np.array([r["confidence"] for r in rows])
+        vio = np.array([r["violation"] for r in rows])
+        y = np.array([r["correct"] for r in rows])
+        w, b = fit_logistic(visibility_matrix(conf, vio), y, l2=args.l2, signs=VISIBILITY_SIGNS)
+        passes.append({"pass": k + 1, "pairs": len(rows), "correct": int(y.sum()), "vis_w": w.round(4).tolist(),
+                       "vis_b": round(b, 4)})
+        head.vis_w, head.vis_b = w, b
     new = np.array([head.with_visibility(c, v) for c, v in zip(conf, vio)])
     report = {"pairs": len(rows), "correct": int(y.sum()), "before": rates(conf, y), "after": rates(new, y),
-              "sets": sorted({r["set"] for r in rows}), "features": list(VISIBILITY_FEATURES), "l2": args.l2}
+              "passes": passes, "sets": sorted({r["set"] for r in rows}), "features": list(VISIBILITY_FEATURES),
+              "l2": args.l2}
     head.meta["visibility"] = report
     out = head.save(args.out or args.head)
     print(json.dumps({"out": str(out), "vis_w": w.round(4).tolist(), "vis_b": round(b, 4), **report}, indent=1))

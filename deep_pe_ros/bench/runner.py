@@ -70,7 +70,8 @@ class _Evaluators:
             name = "deep_pe" if row in self.weights else row
             spec = self.weights.get(row, "")
             weights, _, calibration = spec.partition("@")       # FILE[@auto|none|HEAD.trust.json|PRESET:HEAD,...]
-            calibration = head_for_preset(calibration, cfg.preset)
+            weights = for_preset(weights, cfg.preset, "")          # FILE or PRESET:FILE,... ("" = shipped)
+            calibration = for_preset(calibration, cfg.preset, "auto")
             c = cfg.replace(evaluator=name, weights=weights if row in self.weights else cfg.weights,
                             calibration=calibration or cfg.calibration)
             try:
@@ -80,14 +81,14 @@ class _Evaluators:
         return self.cache[key]
 
 
-def head_for_preset(spec: str, preset_name: str) -> str:
-    """``indoor:A.json,outdoor:B.json`` → the entry of this preset ("auto" when it has none); any other
-    spec (auto, none, one file) is for every preset.
+def for_preset(spec: str, preset_name: str, default: str) -> str:
+    """``indoor:A,outdoor:B`` → the entry of this preset (``default`` when it has none); any other spec
+    (one file, auto, none) is for every preset.
     """
     if ":" not in spec:
         return spec
     table = dict(item.split(":", 1) for item in spec.split(",") if ":" in item)
-    return table.get(preset_name, "auto")
+    return table.get(preset_name, default)
 
 
 def _pair_record(pair: dict, set_name: str, opts: BenchOptions, evs: _Evaluators, peers: Dict[str, object]) -> dict:
@@ -317,9 +318,9 @@ def add_cli(subparsers) -> None:
     p.add_argument("--limit", type=int, help="at most the first N pairs per set, in manifest order (quick runs)")
     p.add_argument("--pairs", metavar="GLOB", help="only pairs whose file stem matches GLOB (e.g. 'dragon_*')")
     p.add_argument("--extra-weights", action="append", default=[], metavar="NAME=FILE[@CALIBRATION]",
-                   help="an extra Deep-PE row with other weights (empty: each preset's shipped file) and "
-                        "optionally another trust head (auto, none, a .trust.json file, or one per preset: "
-                        "indoor:A.json,outdoor:B.json), e.g. raw=W.pt@none; repeatable")
+                   help="an extra Deep-PE row with other weights (empty: each preset's shipped file; or one per "
+                        "preset: object:W.pt) and optionally another trust head (auto, none, a .trust.json file, "
+                        "or one per preset: indoor:A.json,outdoor:B.json), e.g. raw=W.pt@none; repeatable")
     p.add_argument("--max-correspondences", type=int, help="override the presets' correspondence cap")
     p.add_argument("--no-sensor", action="store_true",
                    help="ignore the sensor recorded in the pair files (fsv unavailable, no visibility channel)")

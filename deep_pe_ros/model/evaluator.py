@@ -117,6 +117,10 @@ class DeepPEEvaluator(Evaluator):
         return Scores(score=calibrated, confidence=calibrated.copy(), timings_ms=timings, raw_confidence=conf,
                       support=cues.support)
 
+    @property
+    def has_free_space_stage(self) -> bool:
+        return self.head is not None and self.head.vis_w is not None
+
     def chosen_confidence(self, confidence: float, violation: float | None) -> float:
         return confidence if self.head is None else self.head.with_visibility(confidence, violation)
 

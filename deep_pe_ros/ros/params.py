@@ -100,6 +100,9 @@ PARAMS: Tuple[Param, ...] = (
           "(conservative at depth edges and between LiDAR rings).", field="visibility_window", range=(0, 5)),
     Param("max_violation", float, "Fail a pose whose free-space violation share exceeds this (0 = off; needs "
           "a sensor model).", field="max_violation", range=(0.0, 1.0), preset_derived=True),
+    Param("free_space_rerank", int, "With a sensor model and a trust head that has a free-space stage: the "
+          "m most confident candidates are refined and tested for free-space violation, and the most confident "
+          "after that test wins (1 = only the most confident is tested).", field="free_space_rerank", range=(1, 64)),
     Param("pairing", str, "How clouds are paired: 'synchronized' pairs a source and a target whose stamps "
           "differ by at most sync_slop; 'latest_target' registers every source against the newest target.",
           choices=PAIRINGS, default="synchronized"),
