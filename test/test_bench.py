@@ -275,3 +275,15 @@ def test_extra_row_head_per_preset():
     assert h("indoor:a.json", "object") == "auto"                  # unnamed preset: its shipped head
     assert h("none", "indoor") == "none" and h("x.trust.json", "outdoor") == "x.trust.json" and h("", "indoor") == ""
     assert runner_mod.for_preset("object:ft.pt", "outdoor", "") == ""   # weights: unnamed preset = shipped
+
+
+def test_resume_signature_follows_the_models(tmp_path):
+    """Records made with another head or weights file are not resumed as if they were this run's."""
+    head = tmp_path / "h.trust.json"
+    head.write_text("{}")
+    opts = BenchOptions(data=[], out=str(tmp_path), extra_weights={"x": f"@object:{head}"})
+    a = opts.signature()
+    assert opts.signature() == a
+    head.write_text('{"refitted": true}')
+    assert opts.signature() != a
+    assert BenchOptions(data=[], out=str(tmp_path)).signature() != a

@@ -15,48 +15,62 @@ $G --kind outdoor --split train --pairs 100 --seed 0 --out datasets/train_outdoo
 $G --kind outdoor --split train --pairs 20 --seed 20000 --bin none --out datasets/train_outdoor/outdoor_none
 $G --kind outdoor --split val --pairs 30 --seed 0 --out datasets/val_outdoor/outdoor
 $G --kind outdoor --split val --pairs 10 --seed 20000 --bin none --out datasets/val_outdoor/outdoor_none
-$G --kind object --split train --pairs 240 --seed 0 --bin lo --out datasets/train_object/object_lo
-$G --kind object --split train --pairs 160 --seed 10000 --bin hi --out datasets/train_object/object_hi
-$G --kind object --split train --pairs 40 --seed 20000 --bin none --out datasets/train_object/object_none
-$G --kind object --split val --pairs 40 --seed 0 --bin lo --out datasets/val_object/object_lo
-$G --kind object --split val --pairs 30 --seed 10000 --bin hi --out datasets/val_object/object_hi
-$G --kind object --split val --pairs 16 --seed 20000 --bin none --out datasets/val_object/object_none
-$G --kind object --split val --pairs 60 --seed 30000 --bin hi --out datasets/val_object/object_hi2
-$G --kind object --split val --pairs 60 --seed 40000 --bin lo --out datasets/val_object/object_lo2
+# object scans with the scattered-bump relief (the generator's default since 2026-12-16; the sets before it,
+# datasets/*_object with relief "waves", made the earlier object head, kept in git history)
+$G --kind object --split train --pairs 240 --seed 0 --bin lo --out datasets/train_object2/object_lo
+$G --kind object --split train --pairs 160 --seed 10000 --bin hi --out datasets/train_object2/object_hi
+$G --kind object --split train --pairs 40 --seed 20000 --bin none --out datasets/train_object2/object_none
+$G --kind object --split val --pairs 40 --seed 0 --bin lo --out datasets/val_object2/object_lo
+$G --kind object --split val --pairs 30 --seed 10000 --bin hi --out datasets/val_object2/object_hi
+$G --kind object --split val --pairs 16 --seed 20000 --bin none --out datasets/val_object2/object_none
+$G --kind object --split val --pairs 60 --seed 30000 --bin hi --out datasets/val_object2/object_hi2
+$G --kind object --split val --pairs 60 --seed 40000 --bin lo --out datasets/val_object2/object_lo2
 $G --kind outdoor --split val --pairs 30 --seed 30000 --bin lo --out datasets/val_outdoor/outdoor_lo
 # --- outdoor model: the indoor model fine-tuned on generated LiDAR pairs (incl. no-overlap negatives) -------
 $D train --data datasets/train_outdoor --val datasets/val_outdoor --out runs/outdoor_ft12.pt --epochs 12 \
     --workers 1 --threads 1 --cache runs/cache_outdoor --seed 0 --init deep_pe_ros/weights/deep_pe_indoor.pt --lr 3e-4
 cp runs/outdoor_ft12.pt deep_pe_ros/weights/deep_pe_outdoor.pt
-# --- object model candidate (runner-up, not shipped: see benchmarks/real_dev/README.md) -------------------
-$D train --data datasets/train_object --val datasets/val_object --out runs/object_ft.pt --epochs 10 \
-    --workers 1 --threads 1 --cache runs/cache_object --seed 0 --init deep_pe_ros/weights/deep_pe_indoor.pt --lr 3e-4
+# --- object network candidate: the indoor network fine-tuned on the bump-relief object scans --------------
+$D train --data datasets/train_object2 --val datasets/val_object2 --out runs/object_ft2.pt --epochs 10 \
+    --workers 1 --threads 1 --cache runs/cache_object2 --seed 0 --init deep_pe_ros/weights/deep_pe_indoor.pt --lr 3e-4
 # --- per-candidate evidence of the generated sets (raw network output) -----------------------------------
-P=".venv/bin/python benchmarks/trust/collect.py --out runs/cues"
-$P datasets/val/indoor_lo datasets/val/indoor_hi datasets/val/indoor_none datasets/train/indoor_lo datasets/train/indoor_hi \
-   datasets/val_object/object_lo datasets/val_object/object_hi datasets/val_object/object_none \
-   datasets/val_object/object_hi2 datasets/val_object/object_lo2
-$P datasets/val_outdoor/outdoor datasets/val_outdoor/outdoor_lo datasets/val_outdoor/outdoor_none datasets/train_outdoor/outdoor datasets/train_outdoor/outdoor_none
-# --- the shipped trust heads ------------------------------------------------------------------------------
+P=".venv/bin/python benchmarks/trust/collect.py"
+$P --out runs/cues datasets/val/indoor_lo datasets/val/indoor_hi datasets/val/indoor_none datasets/train/indoor_lo \
+   datasets/train/indoor_hi
+$P --out runs/cues datasets/val_outdoor/outdoor datasets/val_outdoor/outdoor_lo datasets/val_outdoor/outdoor_none \
+   datasets/train_outdoor/outdoor datasets/train_outdoor/outdoor_none
+O2="datasets/val_object2/object_lo datasets/val_object2/object_hi datasets/val_object2/object_none \
+    datasets/val_object2/object_hi2 datasets/val_object2/object_lo2"
+$P --out runs/cues2 $O2
+$P --out runs/cues_ft2 --weights runs/object_ft2.pt $O2
+# --- the trust heads --------------------------------------------------------------------------------------
 F=".venv/bin/python benchmarks/trust/fit.py --logit-jitter 2"
-R=runs/cues
+R=runs/cues; R2=runs/cues2; C=runs/cues_ft2
+CAL2="object_lo object_hi object_none object_lo2 object_hi2"
 $F --weights deep_pe_ros/weights/deep_pe_indoor.pt --select $R/train_indoor_lo $R/train_indoor_hi \
    --calibrate $R/val_indoor_lo $R/val_indoor_hi $R/val_indoor_none                 # deep_pe_indoor.trust.json
-$F --weights deep_pe_ros/weights/deep_pe_indoor.pt --preset object --select $R/train_indoor_lo $R/train_indoor_hi \
-   --calibrate $R/val_object_object_lo $R/val_object_object_hi $R/val_object_object_none \
-   $R/val_object_object_lo2 $R/val_object_object_hi2                               # deep_pe_indoor.object.trust.json
 $F --weights deep_pe_ros/weights/deep_pe_outdoor.pt --select $R/train_outdoor_outdoor $R/train_outdoor_outdoor_none \
    --calibrate $R/val_outdoor_outdoor $R/val_outdoor_outdoor_lo $R/val_outdoor_outdoor_none  # deep_pe_outdoor.trust.json
-# --- runner-up network (object fine-tune, best-validation file after 4 of its 10 epochs) and its head -----
-cp runs/object_ft.pt runs/object_ft_e4.pt     # (the file as it stood after epoch 4 of the run above)
-.venv/bin/python benchmarks/trust/collect.py --weights runs/object_ft_e4.pt --out runs/cues_objft ../shared/data/real/dev \
-   datasets/val_object/object_lo datasets/val_object/object_hi datasets/val_object/object_none
-.venv/bin/python benchmarks/trust/fit.py --weights runs/object_ft_e4.pt --preset object --select $R/train_indoor_lo \
-   $R/train_indoor_hi --calibrate runs/cues_objft/val_object_object_lo runs/cues_objft/val_object_object_hi \
-   runs/cues_objft/val_object_object_none
+# object heads: the indoor network's (ranking from the indoor train pairs, calibration on the bump-relief val
+# scans) and the fine-tune's (ranking on val lo2 + hi2, calibration on all five val sets)
+$F --weights deep_pe_ros/weights/deep_pe_indoor.pt --preset object --select $R/train_indoor_lo $R/train_indoor_hi \
+   --calibrate $(for s in $CAL2; do echo $R2/val_object2_$s; done) --out runs/headA.object.trust.json
+$F --weights runs/object_ft2.pt --preset object --select $C/val_object2_object_lo2 $C/val_object2_object_hi2 \
+   --calibrate $(for s in $CAL2; do echo $C/val_object2_$s; done) --out runs/object_ft2.object.trust.json
+# the free-space stage of the indoor and outdoor heads (generated val pairs with sensors, two passes)
+V=".venv/bin/python benchmarks/trust/fit_visibility.py"
+$V --weights deep_pe_ros/weights/deep_pe_indoor.pt --head deep_pe_ros/weights/deep_pe_indoor.trust.json \
+   --cache runs/vis_rows/indoor.jsonl datasets/val/indoor_lo datasets/val/indoor_hi datasets/val/indoor_none
+$V --weights deep_pe_ros/weights/deep_pe_outdoor.pt --head deep_pe_ros/weights/deep_pe_outdoor.trust.json \
+   --cache runs/vis_rows/outdoor.jsonl datasets/val_outdoor/outdoor datasets/val_outdoor/outdoor_lo datasets/val_outdoor/outdoor_none
+# the heads before this stage (the runner-up rows below): as committed in 73f1e64
+mkdir -p runs/heads_v1
+for h in deep_pe_indoor deep_pe_outdoor deep_pe_indoor.object; do
+  git show 73f1e64:deep_pe_ros/weights/$h.trust.json > runs/heads_v1/$h.trust.json
+done
+OBJECT_CHOICE
 # --- benchmarks ------------------------------------------------------------------------------------------
-$D bench --data ../shared/data/real/dev --extra-weights deep_pe_raw=@none \
-   --extra-weights deep_pe_indoor_head=deep_pe_ros/weights/deep_pe_indoor.pt@deep_pe_ros/weights/deep_pe_indoor.trust.json \
-   --extra-weights deep_pe_object_ft=runs/object_ft_e4.pt@runs/object_ft_e4.object.trust.json --out benchmarks/real_dev
+NOFS="deep_pe_no_fs_stage=@indoor:runs/heads_v1/deep_pe_indoor.trust.json,outdoor:runs/heads_v1/deep_pe_outdoor.trust.json"
+DEV_BENCH
 $D bench --data datasets/test/indoor_hi datasets/test/indoor_lo datasets/test/outdoor --evaluators cc,mae,mse,fs_tcd,fsv,deep_pe \
-   --extra-weights deep_pe_raw=@none --peers "" --out benchmarks/trust_generated
+   --extra-weights deep_pe_raw=@none --extra-weights "$NOFS" --peers "" --out benchmarks/trust_generated

@@ -53,7 +53,25 @@ class BenchOptions:
             d.pop(k)
         if d["use_sensor"]:          # the default; left out so records of earlier runs still resume
             d.pop("use_sensor")
+        d["models"] = self.models_digest()
         return hashlib.sha1(json.dumps(d, sort_keys=True).encode()).hexdigest()[:12]
+
+    def models_digest(self) -> str:
+        """Digest of the shipped weights and trust heads and of every file an extra row names: records
+        made with other models (retrained weights, a refitted head) are not resumed as if they were these."""
+        from ..model.weights import WEIGHTS_DIR
+
+        files = sorted(WEIGHTS_DIR.glob("*.pt")) + sorted(WEIGHTS_DIR.glob("*.trust.json"))
+        for spec in self.extra_weights.values():
+            for part in spec.replace("@", ",").split(","):
+                f = Path(part.split(":", 1)[-1])
+                if part and f.is_file():
+                    files.append(f)
+        h = hashlib.sha1()
+        for f in files:
+            h.update(f.name.encode())
+            h.update(hashlib.sha1(f.read_bytes()).digest())
+        return h.hexdigest()
 
 
 class _Evaluators:
