@@ -209,3 +209,22 @@ def test_cli_object_none(tmp_path, capsys):
                               "--out", str(tmp_path / "g"), "--bin", "none", "--quiet"])
     assert run_cli(args) == 0
     assert "wrote 1 object pairs" in capsys.readouterr().out
+
+
+def test_cli_relief_choice(tmp_path):
+    """--relief waves gives the object generator before the bumps (its manifest says which); the
+    option is for objects only, a one-line error otherwise."""
+    parser = argparse.ArgumentParser(prog="deep-pe")
+    add_cli(parser.add_subparsers(dest="command"))
+    base = ["data", "generate", "--split", "val", "--pairs", "1", "--bin", "hi", "--quiet"]
+    out = {}
+    for relief in ("waves", "bumps"):
+        args = parser.parse_args(base + ["--kind", "object", "--relief", relief, "--out", str(tmp_path / relief)])
+        assert run_cli(args) == 0
+        man = json.loads((tmp_path / relief / "manifest.json").read_text())
+        assert man["params"]["relief"] == relief
+        out[relief] = np.load(tmp_path / relief / "pair_00000.npz")["src"]
+    assert out["waves"].shape != out["bumps"].shape or not np.allclose(out["waves"], out["bumps"])
+    args = parser.parse_args(base + ["--kind", "indoor", "--relief", "waves", "--out", str(tmp_path / "i")])
+    with pytest.raises(ValueError, match="relief: only for --kind object"):
+        run_cli(args)

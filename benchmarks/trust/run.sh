@@ -15,8 +15,14 @@ $G --kind outdoor --split train --pairs 100 --seed 0 --out datasets/train_outdoo
 $G --kind outdoor --split train --pairs 20 --seed 20000 --bin none --out datasets/train_outdoor/outdoor_none
 $G --kind outdoor --split val --pairs 30 --seed 0 --out datasets/val_outdoor/outdoor
 $G --kind outdoor --split val --pairs 10 --seed 20000 --bin none --out datasets/val_outdoor/outdoor_none
-# object scans with the scattered-bump relief (the generator's default since 2026-12-16; the sets before it,
-# datasets/*_object with relief "waves", made the earlier object head, kept in git history)
+# object scans: the wave-relief sets (the generator before 2026-12-16, byte-identical with --relief waves) that
+# the shipped object head is calibrated on, and the scattered-bump sets (the default now) of its runner-ups
+W="--relief waves"
+$G --kind object --split val --pairs 40 --seed 0 --bin lo --out datasets/val_object/object_lo $W
+$G --kind object --split val --pairs 30 --seed 10000 --bin hi --out datasets/val_object/object_hi $W
+$G --kind object --split val --pairs 16 --seed 20000 --bin none --out datasets/val_object/object_none $W
+$G --kind object --split val --pairs 60 --seed 30000 --bin hi --out datasets/val_object/object_hi2 $W
+$G --kind object --split val --pairs 60 --seed 40000 --bin lo --out datasets/val_object/object_lo2 $W
 $G --kind object --split train --pairs 240 --seed 0 --bin lo --out datasets/train_object2/object_lo
 $G --kind object --split train --pairs 160 --seed 10000 --bin hi --out datasets/train_object2/object_hi
 $G --kind object --split train --pairs 40 --seed 20000 --bin none --out datasets/train_object2/object_none
@@ -41,7 +47,10 @@ $P --out runs/cues datasets/val_outdoor/outdoor datasets/val_outdoor/outdoor_lo 
    datasets/train_outdoor/outdoor datasets/train_outdoor/outdoor_none
 O2="datasets/val_object2/object_lo datasets/val_object2/object_hi datasets/val_object2/object_none \
     datasets/val_object2/object_hi2 datasets/val_object2/object_lo2"
+$P --out runs/cues datasets/val_object/object_lo datasets/val_object/object_hi datasets/val_object/object_none \
+   datasets/val_object/object_hi2 datasets/val_object/object_lo2
 $P --out runs/cues2 $O2
+$P --out runs/cues2 datasets/train_object2/object_lo datasets/train_object2/object_hi datasets/train_object2/object_none
 $P --out runs/cues_ft2 --weights runs/object_ft2.pt $O2
 # --- the trust heads --------------------------------------------------------------------------------------
 F=".venv/bin/python benchmarks/trust/fit.py --logit-jitter 2"
@@ -51,8 +60,12 @@ $F --weights deep_pe_ros/weights/deep_pe_indoor.pt --select $R/train_indoor_lo $
    --calibrate $R/val_indoor_lo $R/val_indoor_hi $R/val_indoor_none                 # deep_pe_indoor.trust.json
 $F --weights deep_pe_ros/weights/deep_pe_outdoor.pt --select $R/train_outdoor_outdoor $R/train_outdoor_outdoor_none \
    --calibrate $R/val_outdoor_outdoor $R/val_outdoor_outdoor_lo $R/val_outdoor_outdoor_none  # deep_pe_outdoor.trust.json
-# object heads: the indoor network's (ranking from the indoor train pairs, calibration on the bump-relief val
-# scans) and the fine-tune's (ranking on val lo2 + hi2, calibration on all five val sets)
+# object heads: the shipped one (indoor network, ranking from the indoor train pairs, calibration on the
+# wave-relief object val scans) and two runner-ups: the same network calibrated on the bump-relief val scans,
+# and the fine-tune (ranking on val lo2 + hi2, calibration on all five bump-relief val sets)
+$F --weights deep_pe_ros/weights/deep_pe_indoor.pt --preset object --select $R/train_indoor_lo $R/train_indoor_hi \
+   --calibrate $R/val_object_object_lo $R/val_object_object_hi $R/val_object_object_none \
+   $R/val_object_object_lo2 $R/val_object_object_hi2                               # deep_pe_indoor.object.trust.json
 $F --weights deep_pe_ros/weights/deep_pe_indoor.pt --preset object --select $R/train_indoor_lo $R/train_indoor_hi \
    --calibrate $(for s in $CAL2; do echo $R2/val_object2_$s; done) --out runs/headA.object.trust.json
 $F --weights runs/object_ft2.pt --preset object --select $C/val_object2_object_lo2 $C/val_object2_object_hi2 \
@@ -68,9 +81,15 @@ mkdir -p runs/heads_v1
 for h in deep_pe_indoor deep_pe_outdoor deep_pe_indoor.object; do
   git show 73f1e64:deep_pe_ros/weights/$h.trust.json > runs/heads_v1/$h.trust.json
 done
-OBJECT_CHOICE
+# (also measured, not in the report: the indoor network with a ranking fitted on the bump-relief *train* scans;
+#  it chose 36 % instead of 41 % of the dev 10-30 % pairs correctly in benchmarks/trust/check.py)
+$F --weights deep_pe_ros/weights/deep_pe_indoor.pt --preset object --select $R2/train_object2_object_lo \
+   $R2/train_object2_object_hi --calibrate $(for s in $CAL2; do echo $R2/val_object2_$s; done) --out runs/headB.object.trust.json
 # --- benchmarks ------------------------------------------------------------------------------------------
 NOFS="deep_pe_no_fs_stage=@indoor:runs/heads_v1/deep_pe_indoor.trust.json,outdoor:runs/heads_v1/deep_pe_outdoor.trust.json"
-DEV_BENCH
+$D bench --data ../shared/data/real/dev --extra-weights deep_pe_raw=@none --extra-weights "$NOFS" \
+   --extra-weights "deep_pe_object_head2=@object:runs/headA.object.trust.json" \
+   --extra-weights "deep_pe_object_ft2=object:runs/object_ft2.pt@object:runs/object_ft2.object.trust.json" \
+   --out benchmarks/real_dev
 $D bench --data datasets/test/indoor_hi datasets/test/indoor_lo datasets/test/outdoor --evaluators cc,mae,mse,fs_tcd,fsv,deep_pe \
    --extra-weights deep_pe_raw=@none --extra-weights "$NOFS" --peers "" --out benchmarks/trust_generated

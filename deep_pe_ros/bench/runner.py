@@ -58,7 +58,8 @@ class BenchOptions:
 
     def models_digest(self) -> str:
         """Digest of the shipped weights and trust heads and of every file an extra row names: records
-        made with other models (retrained weights, a refitted head) are not resumed as if they were these."""
+        made with other models (retrained weights, a refitted head) are not resumed as if they were these.
+        """
         from ..model.weights import WEIGHTS_DIR
 
         files = sorted(WEIGHTS_DIR.glob("*.pt")) + sorted(WEIGHTS_DIR.glob("*.trust.json"))

@@ -15,6 +15,7 @@ from typing import Optional, Union
 import numpy as np
 from tqdm import tqdm
 
+from .objects import RELIEFS
 from .pairs import (
     BINS,
     OUTDOOR_NONE_DISTANCE,
@@ -170,6 +171,8 @@ def add_cli(subparsers) -> None:
     g.add_argument("--overlap-min", type=float, default=None, help="override the bin's lower overlap bound")
     g.add_argument("--overlap-max", type=float, default=None, help="override the bin's upper overlap bound")
     g.add_argument("--pairs-per-scene", type=int, default=None, help="pairs drawn from one room / drive / object (4)")
+    g.add_argument("--relief", choices=RELIEFS, default=None,
+                   help="object surface relief: bumps (default) or waves (the object generator before 2026-12-16)")
     g.add_argument("--quiet", action="store_true", help="no progress bar")
     p.set_defaults(func=run_cli)
 
@@ -178,9 +181,14 @@ def run_cli(args) -> int:
     """Run a parsed ``data`` command; raises ValueError (one line) on bad arguments."""
     if getattr(args, "data_command", None) != "generate":
         raise ValueError("data: use `deep-pe data generate ...`")
+    params = None
+    if args.relief is not None:
+        if args.kind != "object":
+            raise ValueError("relief: only for --kind object")
+        params = ObjectParams(relief=args.relief)
     out = generate(args.kind, args.split, args.pairs, args.seed, args.out, bin=args.bin,
                    progress=not args.quiet, overlap_min=args.overlap_min, overlap_max=args.overlap_max,
-                   pairs_per_scene=args.pairs_per_scene)
+                   pairs_per_scene=args.pairs_per_scene, params=params)
     man = json.loads((out / "manifest.json").read_text())
     ov = [p["overlap"] for p in man["pairs"]]
     print(f"wrote {man['num_pairs']} {args.kind} pairs to {out} (overlap {min(ov):.2f}-{max(ov):.2f}, "
