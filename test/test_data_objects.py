@@ -213,7 +213,8 @@ def test_cli_object_none(tmp_path, capsys):
 
 def test_cli_relief_choice(tmp_path):
     """--relief waves gives the object generator before the bumps (its manifest says which); the
-    option is for objects only, a one-line error otherwise."""
+    option is for objects only, a one-line error otherwise.
+    """
     parser = argparse.ArgumentParser(prog="deep-pe")
     add_cli(parser.add_subparsers(dest="command"))
     base = ["data", "generate", "--split", "val", "--pairs", "1", "--bin", "hi", "--quiet"]

@@ -213,9 +213,9 @@ def surface_bumps(rng: np.random.Generator, V: np.ndarray, F: np.ndarray, radius
 
     Unlike plane waves, which repeat and so give descriptors that match at many places, scattered bumps
     of mixed size make each centimetre of surface different, as the scales, claws and carving of a real
-    statuette do: on generated turntable pairs with > 30 % overlap this doubled the FPFH inlier ratio
-    (median 2.4 → 4.7 %) and raised the share with a correct SC2-PCR candidate from 67 to 93 %
-    (the real dragon scans: 100 %).
+    statuette do: on 15 generated turntable pairs with > 30 % overlap this raised the median FPFH
+    inlier ratio from 2.4 to 4.3 % and the share with a correct SC2-PCR candidate from 67 to 80 %
+    (the real dragon scans: 100 %; ``benchmarks/features/object_relief.py``).
     """
     from scipy.spatial import cKDTree
 
