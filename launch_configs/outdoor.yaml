@@ -36,6 +36,7 @@ register_node:
     visibility_symmetric: true   # also test the target against the source's range image
     fsv_weight: 100.0         # fsv score = ln(CC) - fsv_weight x violation
     max_violation: 0.10       # fail poses with a larger free-space violation share (0 = off)
+    free_space_rerank: 4      # with a sensor: test the 4 most confident candidates' violation
     pairing: latest_target    # synchronized | latest_target
     sync_slop: 0.05           # s (synchronized pairing only)
     publish_aligned_cloud: false

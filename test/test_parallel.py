@@ -183,10 +183,12 @@ def test_replay_of_a_folder_of_bags_on_ray_matches_serial_and_resumes_after_ctrl
         f"replay {fleet / 'walk_0'}", f"replay {fleet / 'walk_1'}"]
     assert "fleet: 2 bags, 6 pairs, registration recall" in serial.stdout
 
-    # Ray, a worker killed on the second bag's first pair, and Ctrl-C once the first bag's first row is
-    # written (the hold hook keeps the driver there until the signal).
+    # Ray, and Ctrl-C once the first bag's first row is written (the hold hook keeps the driver there
+    # until the signal). Which tasks were already handed out by then depends on which worker finished
+    # first, so the worker is killed only in the rerun below, where its count of retries is certain.
     out = tmp_path / "ray"
-    env = {**os.environ, EXIT_KEY_ENV: "1#0", EXIT_MARKER_ENV: str(tmp_path / "killed"), HOLD_ENV: "1"}
+    env = {**os.environ, EXIT_MARKER_ENV: str(tmp_path / "killed"), HOLD_ENV: "1"}
+    env.pop(EXIT_KEY_ENV, None)
     cmd = [sys.executable, "-m", "deep_pe_ros.cli", "replay", str(fleet), *REPLAY, "--workers", "2", "--out", str(out)]
     code, stdout, stderr = interrupt_after_first_row(cmd, env, out / "walk_0" / "pairs.csv")
     assert code == 130, stdout + stderr
@@ -194,8 +196,10 @@ def test_replay_of_a_folder_of_bags_on_ray_matches_serial_and_resumes_after_ctrl
     assert part["interrupted"] is True and part["pairs"] >= 1 and part["engine"]["workers"] == 2
     assert "Traceback" not in stderr
 
-    # The rerun (Ray again, without the hold) resumes after the rows written and ends equal to serial.
+    # The rerun (Ray again, without the hold, a worker killed on the second bag's first pair) resumes
+    # after the rows written and ends equal to serial.
     env.pop(HOLD_ENV)
+    env[EXIT_KEY_ENV] = "1#0"
     again = _cli("replay", fleet, *REPLAY, "--workers", "2", "--out", out, env=env)
     assert again.returncode == 0, again.stderr
     assert "resumed:" in again.stdout and "ran on Ray: 2 worker(s) on 1 node(s)" in again.stdout
