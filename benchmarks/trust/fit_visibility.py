@@ -43,7 +43,8 @@ NO_OVERLAP = 0.05
 
 def collect(dirs, weights: str, head: TrustHead, cache: Path) -> list:
     """One row per pair: set, pair, kind, overlap, the chosen candidate's head confidence (before the
-    free-space stage), its violation, correct. ``head`` (with or without a stage) is the pipeline's."""
+    free-space stage), its violation, correct. ``head`` (with or without a stage) is the pipeline's.
+    """
     rows = {}
     if cache.exists():
         for line in cache.read_text().splitlines():
