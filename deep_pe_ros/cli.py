@@ -121,14 +121,6 @@ class PairJob:
     gt: Optional[str] = None
 
 
-def _cloud_file(spec: str) -> Path:
-    """The file behind a cloud spec (``FILE.npz:KEY`` names an array of FILE), as ``clouds.load`` reads it."""
-    p = Path(spec)
-    if not p.exists() and ".npz:" in spec:
-        p = Path(spec.rpartition(":")[0])
-    return p
-
-
 def _read_pair_list(path: str) -> List[PairJob]:
     """``SRC TGT [GT]`` per line (shell-style quoting); paths relative to the list file's folder."""
     lp = Path(path)
@@ -157,6 +149,8 @@ def _read_pair_list(path: str) -> List[PairJob]:
 
 def register_jobs(args) -> List[PairJob]:
     """The pairs a ``register`` call asks for, every file checked before any work starts."""
+    from .clouds import split_spec  # numpy only: cheap, unlike the pipeline
+
     clouds = list(args.clouds)
     if len(clouds) % 2:
         raise CliError(f"register: clouds come in SRC TGT pairs, got {len(clouds)} path(s)")
@@ -172,7 +166,7 @@ def register_jobs(args) -> List[PairJob]:
         jobs[0].gt = args.gt
     for job in jobs:
         for spec in (job.src, job.tgt):
-            f = _cloud_file(spec)
+            f = split_spec(spec)[0]
             if not f.exists():
                 raise CliError(f"{f}: no such file")
         if job.gt and not Path(job.gt).exists():

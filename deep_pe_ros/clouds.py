@@ -3,7 +3,7 @@
 from __future__ import annotations
 
 from pathlib import Path
-from typing import Optional
+from typing import Optional, Tuple
 
 import numpy as np
 
@@ -52,15 +52,24 @@ def _load_pcd(path: Path) -> np.ndarray:
     return np.asarray(pc.points)
 
 
+def split_spec(path: str | Path) -> Tuple[Path, Optional[str]]:
+    """A cloud spec as (file, npz key): ``FILE.npz:KEY`` names array KEY of FILE (when no file is called
+    that whole); any other path is the file itself, key None.
+    """
+    p = Path(path)
+    if not p.exists() and ".npz:" in str(path):
+        head, _, key = str(path).rpartition(":")
+        return Path(head), key
+    return p, None
+
+
 def load(path: str | Path, frame: str = "", key: Optional[str] = None) -> Cloud:
     """Load ``.ply``, ``.pcd``, ``.npy``/``.npz`` (N×3+, first three columns xyz), KITTI ``.bin`` or text.
 
     ``FILE.npz:KEY`` picks an array of an ``.npz`` (e.g. ``pair.npz:tgt`` of a generated pair file).
     """
-    p = Path(path)
-    if not p.exists() and key is None and ".npz:" in str(path):
-        head, _, key = str(path).rpartition(":")
-        p = Path(head)
+    p, spec_key = split_spec(path) if key is None else (Path(path), None)
+    key = key if key is not None else spec_key
     if not p.exists():
         raise CloudError(f"{p}: no such file")
     if p.is_dir():

@@ -229,6 +229,15 @@ class Config:
         return d
 
 
+# The fields that pick the evaluator object itself (its weights and trust head): a change to any of them
+# needs a new evaluator, every other field applies to the existing one.
+EVALUATOR_FIELDS = ("evaluator", "weights", "device", "preset", "calibration")
+
+
+def evaluator_identity(cfg: "Config") -> tuple:
+    return tuple(getattr(cfg, f) for f in EVALUATOR_FIELDS)
+
+
 # Config field → the parameter name users see, where they differ.
 _ROS_NAME = {"lambda_": "lambda", "t_m": "t", "preset": "config"}
 

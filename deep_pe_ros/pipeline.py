@@ -18,7 +18,7 @@ import numpy as np
 from . import features as feat
 from . import matching, sc2pcr
 from .clouds import clean
-from .config import Config, preset
+from .config import Config, evaluator_identity, preset
 from .evaluators import Evaluator, PairContext, correspondence_count, get_evaluator
 from .structures import Candidates, Cloud, Features, Result
 
@@ -123,20 +123,24 @@ def select(prep: Prepared, evaluator: Evaluator, config: Optional[Config] = None
         return sc2pcr.refine(T0, ctx.corr.P, ctx.corr.Q, cfg.refine_threshold, cfg.refine_iters)
 
     t0 = time.perf_counter()
-    m = cfg.free_space_rerank if evaluator.has_free_space_stage else 1
+    pv = _pair_visibility(ctx, cfg)
+    timings["visibility"] = _ms(t0)              # range images (memoised per pair and target)
+    t0 = time.perf_counter()
+    m = cfg.free_space_rerank if (pv is not None and evaluator.has_free_space_stage) else 1
     top = [int(j) for j in order[:m]]
-    poses = [refined(j) for j in top]
+    poses = np.stack([refined(j) for j in top])
     timings["refine"] = _ms(t0)
     t0 = time.perf_counter()
-    viols = free_space_violations(ctx, cfg, np.stack(poses))
-    timings["visibility"] = _ms(t0)
-    k = 0
-    if viols is not None and len(top) > 1:      # the free-space stage may prefer a less confident candidate
-        after = [evaluator.chosen_confidence(float(scores.confidence[j]), v) for j, v in zip(top, viols)]
-        k = int(np.argmax(after))                # first maximum: ties keep the head's order
-    pick, T = top[k], poses[k]
+    viols = None if pv is None else np.asarray(
+        pv.statistics(poses[:, :3, :3], poses[:, :3, 3], cfg.visibility_margin).violation, np.float64)
+    timings["visibility"] += _ms(t0)
+    vs = [None] * len(top) if viols is None else [float(v) for v in viols]
+    after = None                                 # each tested pose's confidence once its violation is known
+    if scores.confidence is not None:
+        after = [evaluator.chosen_confidence(float(scores.confidence[j]), v) for j, v in zip(top, vs)]
+    k = int(np.argmax(after)) if after is not None and len(top) > 1 else 0   # first maximum: ties keep the order
+    pick, T, violation = top[k], poses[k], vs[k]
     best = int(sl[pick])
-    violation = None if viols is None else float(viols[k])
     r = np.linalg.norm(ctx.corr.P.astype(np.float64) @ T[:3, :3].T + T[:3, 3] - ctx.corr.Q, axis=1)
     inliers = int((r < cfg.inlier_threshold).sum())
     conf = None
@@ -151,8 +155,8 @@ def select(prep: Prepared, evaluator: Evaluator, config: Optional[Config] = None
     if violation is not None and cfg.max_violation > 0 and violation > cfg.max_violation:
         gates.append(f"free-space violation {100 * violation:.1f} % above max_violation "
                      f"{100 * cfg.max_violation:.1f} %")
-    if scores.confidence is not None:
-        conf = evaluator.chosen_confidence(float(scores.confidence[pick]), violation)
+    if after is not None:
+        conf = after[k]
         if conf < cfg.lambda_:
             reason = f"confidence {conf:.3f} below lambda {cfg.lambda_:.3f}"
     reason = reason or (gates[0] if gates else "")
@@ -164,14 +168,11 @@ def select(prep: Prepared, evaluator: Evaluator, config: Optional[Config] = None
                   raw_confidence=raw, support=support, gate=bool(gates))
 
 
-def free_space_violations(ctx: PairContext, cfg: Config, T: np.ndarray) -> Optional[np.ndarray]:
-    """Free-space violation shares of poses T (n×4×4) when a sensor model is known (else None)."""
+def _pair_visibility(ctx: PairContext, cfg: Config):
+    """The pair's range images when a sensor model is known, else None (``visibility.from_config``)."""
     from . import visibility  # torch at import: not before a pair needs it (cheap CLI start-up)
 
-    pv = visibility.from_config(ctx, cfg)
-    if pv is None:
-        return None
-    return np.asarray(pv.statistics(T[:, :3, :3], T[:, :3, 3], cfg.visibility_margin).violation, np.float64)
+    return visibility.from_config(ctx, cfg)
 
 
 class Pipeline:
@@ -219,8 +220,7 @@ class Pipeline:
         """Swap parameters for the next pair; rebuild the evaluator only when its identity changes."""
         new.validate()
         old = self._config
-        if (new.evaluator, new.weights, new.device, new.preset, new.calibration) != (
-                old.evaluator, old.weights, old.device, old.preset, old.calibration):
+        if evaluator_identity(new) != evaluator_identity(old):
             self._evaluator = get_evaluator(new.evaluator, new)
         else:
             self._evaluator.config = new

@@ -64,10 +64,9 @@ class BenchOptions:
 
         files = sorted(WEIGHTS_DIR.glob("*.pt")) + sorted(WEIGHTS_DIR.glob("*.trust.json"))
         for spec in self.extra_weights.values():
-            for part in spec.replace("@", ",").split(","):
-                f = Path(part.split(":", 1)[-1])
-                if part and f.is_file():
-                    files.append(f)
+            for part in spec.split("@"):                      # FILE@HEAD, each one file or PRESET:FILE,...
+                table = _preset_table(part)
+                files += [Path(v) for v in (table.values() if table is not None else [part]) if Path(v).is_file()]
         h = hashlib.sha1()
         for f in files:
             h.update(f.name.encode())
@@ -100,14 +99,17 @@ class _Evaluators:
         return self.cache[key]
 
 
-def for_preset(spec: str, preset_name: str, default: str) -> str:
-    """``indoor:A,outdoor:B`` → the entry of this preset (``default`` when it has none); any other spec
-    (one file, auto, none) is for every preset.
-    """
+def _preset_table(spec: str) -> Optional[Dict[str, str]]:
+    """``indoor:A,outdoor:B`` → {preset: value}; None for a spec meant for every preset (one file, auto, none)."""
     if ":" not in spec:
-        return spec
-    table = dict(item.split(":", 1) for item in spec.split(",") if ":" in item)
-    return table.get(preset_name, default)
+        return None
+    return dict(item.split(":", 1) for item in spec.split(",") if ":" in item)
+
+
+def for_preset(spec: str, preset_name: str, default: str) -> str:
+    """The value of ``spec`` for this preset (``default`` when a per-preset table has no entry for it)."""
+    table = _preset_table(spec)
+    return spec if table is None else table.get(preset_name, default)
 
 
 def _pair_record(pair: dict, set_name: str, opts: BenchOptions, evs: _Evaluators, peers: Dict[str, object]) -> dict:

@@ -528,11 +528,11 @@ def verifier_identity(cfg) -> str:
     import hashlib
 
     from ..confidence import resolve_head
-    from ..model.weights import default_weights_path
+    from ..model.weights import weights_path_for
 
     h = hashlib.sha256(repr(cfg).encode())
     if cfg.evaluator == "deep_pe":
-        w = Path(cfg.weights) if cfg.weights else default_weights_path(cfg.preset)
+        w = weights_path_for(cfg)
         h.update(w.read_bytes() if w.exists() else str(w).encode())
         head = resolve_head(cfg.calibration, w, cfg.preset)
         h.update(json.dumps(head.to_dict() if head is not None else None, sort_keys=True).encode())

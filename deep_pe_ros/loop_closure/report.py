@@ -7,8 +7,7 @@ from typing import Dict, List, Optional
 
 import numpy as np
 
-TABLE_POLICIES = ("odometry", "accept_all", "icp_gate", "inlier_gate", "deep_pe", "deep_pe_fs", "deep_pe_guess",
-                  "robust_cauchy", "gnc", "deep_pe_cauchy", "deep_pe_gnc", "oracle")
+from .experiment import POLICIES as TABLE_POLICIES  # every policy, in the experiment's order
 
 
 def plot_sequence(path, kfs, res: Dict[str, dict], title: str) -> None:

@@ -19,7 +19,7 @@ from ..confidence import resolve_head
 from ..devices import resolve_device
 from ..evaluators import Evaluator, correspondence_count
 from ..structures import Candidates, Scores
-from .weights import WeightsError, default_weights_path, load_weights
+from .weights import WeightsError, load_weights, weights_path_for
 
 _TOKENS = itertools.count()
 
@@ -56,8 +56,7 @@ class DeepPEEvaluator(Evaluator):
                  chunk: int = 128, threads: int = 1):
         super().__init__(config)
         self.threads = int(threads)
-        path = weights or getattr(config, "weights", "") or default_weights_path(config.preset)
-        self.path = Path(path)
+        self.path = Path(weights) if weights else weights_path_for(config)
         self.device = resolve_device(device or config.device)
         self.model, self.meta = load_weights(self.path, self.device)
         self.arch = self.model.arch

@@ -123,3 +123,8 @@ def default_weights_path(preset: str = "indoor") -> Path:
                       stacklevel=2)
         return fallback
     return path
+
+
+def weights_path_for(config) -> Path:
+    """The weights file a Config's Deep-PE loads: its ``weights``, else the preset's shipped file."""
+    return Path(config.weights) if getattr(config, "weights", "") else default_weights_path(config.preset)

@@ -29,7 +29,7 @@ from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPo
 from sensor_msgs.msg import PointCloud2
 from std_msgs.msg import Bool, Float32
 
-from deep_pe_ros.config import ConfigError
+from deep_pe_ros.config import ConfigError, evaluator_identity
 from deep_pe_ros.geometry import matrix_to_quaternion, quaternion_to_matrix, transform_points
 from deep_pe_ros.ros import params as P
 from deep_pe_ros.ros.pointcloud2 import PointCloudError, read_xyz, to_pointcloud2
@@ -442,9 +442,8 @@ class RegisterNode(Node):
             return SetParametersResult(successful=False, reason=str(e))
         pipe = None
         # A new evaluator identity means new weights or trust head: build it here so a bad path is refused
-        # now (the calibration was missing from this list: found by fuzzing; the worker then kept the old one).
-        if any(getattr(cfg, f) != getattr(self._cfg, f)
-               for f in ("evaluator", "weights", "device", "preset", "calibration")):
+        # now (the same fields Pipeline.config rebuilds its evaluator for).
+        if evaluator_identity(cfg) != evaluator_identity(self._cfg):
             try:
                 pipe = self._make_pipeline(cfg)
             except StartupError as e:
