@@ -127,7 +127,10 @@ def test_candidates_radius_in_odometry_and_aliases():
 def _check(**kw):
     base = dict(icp_T=np.eye(4), icp_fitness=0.9, icp_rmse=0.1, reg_T=np.eye(4), confidence=0.9, failed=False,
                 reason="", violation=0.0, hypothesis_confidence=0.9, inliers=100, correspondences=500, agrees=True,
-                time_ms=1.0)
+                time_ms=1.0, fine_T=np.eye(4))
+    if kw.pop("agrees", True) is False:           # a registration far from the guess (beyond agree_m)
+        kw.setdefault("reg_T", _pose(20.0, 0.0))
+        base["agrees"] = False
     base.update(kw)
     return ex.Check(**base)
 
@@ -143,6 +146,18 @@ def test_policy_decisions():
     assert not d("inlier_gate", _check(agrees=False))
     assert d("deep_pe", _check()) and not d("deep_pe", _check(confidence=0.49))
     assert not d("deep_pe", _check(agrees=False))
+    assert not d("deep_pe", _check(fine_T=None))          # no registration (too few correspondences)
+    # Agreement is judged under the run's bounds (fitted on the calibration bags), not the stored flag.
+    wide = ex.Settings.for_kind("outdoor", agree_m=25.0)
+    assert ex.decide("deep_pe", c, _check(agrees=False), wide, 0.5, 0.1)[0]
+    # deep_pe_fit: deep_pe_fs at the fitted λ, never below the shipped one.
+    tight = ex.Settings.for_kind("outdoor", loop_lambda=0.8)
+    assert ex.decide("deep_pe_fit", c, _check(confidence=0.85), tight, 0.5, 0.1)[0]
+    assert not ex.decide("deep_pe_fit", c, _check(confidence=0.75), tight, 0.5, 0.1)[0]
+    assert d("deep_pe_fs", _check(confidence=0.75))
+    low = ex.Settings.for_kind("outdoor", loop_lambda=0.2)
+    assert not ex.decide("deep_pe_fit", c, _check(confidence=0.3), low, 0.5, 0.1)[0]
+    assert not ex.decide("deep_pe_fit", c, _check(confidence=0.9, failed=True, violation=0.3), tight, 0.5, 0.1)[0]
     # The free-space gate: a confident pose that violates free space is rejected by deep_pe_fs only.
     k = _check(failed=True, violation=0.3)
     assert d("deep_pe", k) and not d("deep_pe_fs", k)
@@ -153,9 +168,9 @@ def test_policy_decisions():
         for k in (_check(), k, _check(confidence=0.2), _check(agrees=False)):
             assert ex.decide(p, c, k, s, 0.5, 0.1)[0] == d("deep_pe_fs", k)
     fine = _pose(0.1, 0.0)
-    for p in ("deep_pe", "deep_pe_fs", "deep_pe_cauchy", "inlier_gate"):
+    for p in ("deep_pe", "deep_pe_fs", "deep_pe_fit", "deep_pe_cauchy", "inlier_gate"):
         assert ex.decide(p, c, _check(fine_T=fine), s, 0.5, 0.1)[1] is fine
-        assert ex.decide(p, c, _check(), s, 0.5, 0.1)[1] is not fine
+        assert ex.decide(p, c, _check(fine_T=None), s, 0.5, 0.1)[1] is not fine
     alias = ex.Candidate(5, 0, "alias", np.eye(4), np.eye(4), 0, "aliased")
     assert d("oracle", _check()) and not ex.decide("oracle", alias, _check(), s, 0.5, 0.1)[0]
     acc, T = ex.decide("oracle", c, _check(), s, 0.5, 0.1)
@@ -168,13 +183,116 @@ def test_gate_fit_takes_the_cleanest_threshold():
     for i, (fit, ok) in enumerate([(0.9, True), (0.8, True), (0.7, False), (0.6, True), (0.3, False)]):
         c = ex.Candidate(10 + i, i, "radius", np.eye(4), np.eye(4), 0.6, "true" if ok else "aliased")
         items.append((c, _check(icp_fitness=fit, icp_T=np.eye(4) if ok else far, icp_rmse=0.1,
-                                inliers=int(fit * 100), reg_T=np.eye(4) if ok else far)))
+                                inliers=int(fit * 100), reg_T=np.eye(4) if ok else far,
+                                fine_T=np.eye(4) if ok else far)))
     g = ex.fit_gates(items, "outdoor", 0.3)
     assert g["icp_fitness"] == pytest.approx(0.8)        # below it the 0.7 wrong loop would pass
     assert g["min_inliers"] == 80
+    assert (g["agree_deg"], g["agree_m"]) == (20.0, 8.0)  # no drift here: the kind's defaults
+
+
+def test_lambda_and_agreement_fits():
+    """deep_pe_fit's λ: the lowest confidence that keeps the calibration's accepted loops clean; the agreement
+    bounds: the calibration odometry's largest drift between a true loop's ends, with a 25 % margin.
+    """
+    far = _pose(5.0, 0.0)
+    drifted = _pose(0.5, 0.0, np.radians(30.0))                # the odometry 30 deg off at this loop
+    items = []
+    for i, (conf, ok) in enumerate([(0.95, True), (0.9, True), (0.7, False), (0.6, True), (0.3, True)]):
+        c = ex.Candidate(10 + i, i, "radius", drifted if i == 0 else np.eye(4), np.eye(4), 0.6,
+                         "true" if ok else "aliased")
+        items.append((c, _check(confidence=conf, failed=conf < 0.5, reg_T=np.eye(4) if ok else far,
+                                fine_T=np.eye(4) if ok else far)))
+    g = ex.fit_gates(items, "outdoor", 0.3, lam=0.5, max_violation=0.1)
+    assert g["agree_deg"] == pytest.approx(37.5) and g["agree_m"] == 8.0
+    assert g["loop_lambda"] == pytest.approx(0.9)          # 0.7 is the wrong one; 0.6 would let it in
+    # Without the margin the drifted loop's correct registration would not agree (30 deg > 20 deg default).
+    assert not ex.agrees_with(np.eye(4), drifted, ex.Settings.for_kind("outdoor"))
+    # A clean calibration keeps the shipped λ, never lower.
+    clean = [(c, k) for c, k in items if c.label == "true"]
+    assert ex.fit_gates(clean, "outdoor", 0.3, lam=0.5)["loop_lambda"] == 0.5
 
 
 # ----------------------------------------------------------------------------------------- imports, CLI errors
+def test_u_turn_is_one_a_car_can_drive():
+    """Even spacing, a turning radius a car has, inside the road: the old half-ellipse between lanes 2.2 m
+    apart turned 35 deg between two scans at its tip, and KISS-ICP lost the car there.
+    """
+    from deep_pe_ros.loop_closure.worlds import u_turn
+
+    p0, p1 = np.array([105.0, -1.1]), np.array([105.0, 1.1])
+    pos, yaw = u_turn(p0, p1, road_half=3.7, step=0.35)
+    gaps = np.linalg.norm(np.diff(np.vstack([p0, pos, p1]), axis=0), axis=1)
+    assert np.allclose(gaps, gaps.mean(), rtol=0.02) and abs(gaps.mean() - 0.35) < 0.01
+    turn = np.degrees(np.abs(np.angle(np.exp(1j * np.diff(yaw)))))
+    assert turn.max() < 8.0                                        # 0.35 m on a ≥ 2.5 m radius
+    assert 0.35 / np.radians(turn.max()) > 2.5                      # turning radius (m)
+    assert np.abs(pos[:, 1]).max() <= 3.7 and pos[:, 0].min() >= 105.0
+    heading = np.degrees(np.angle(np.exp(1j * yaw[[0, -1]])))
+    assert abs(heading[0]) < 10 and abs(abs(heading[1]) - 180) < 10      # leaves forward, comes back reversed
+
+
+def _box_room(rng, n=20000):
+    """Points on a 6 x 5 x 3 m room's walls, floor and ceiling with a few boxes in it (not degenerate)."""
+    pts = []
+    for axis, lo, hi in ((0, 0.0, 6.0), (1, 0.0, 5.0), (2, 0.0, 3.0)):
+        for v in (lo, hi):
+            p = rng.uniform([0, 0, 0], [6, 5, 3], (n // 6, 3))
+            p[:, axis] = v
+            pts.append(p)
+    for c in ([1.5, 1.0, 0.0], [4.0, 3.5, 0.0], [5.0, 1.0, 0.0], [2.0, 4.0, 0.0]):
+        p = rng.uniform(0, 1, (1500, 3))                               # on the box's faces
+        p[np.arange(1500), rng.integers(0, 3, 1500)] = rng.integers(0, 2, 1500).astype(float)
+        pts.append(p * [0.8, 0.6, 1.0] + c)
+    return np.concatenate(pts)
+
+
+def test_submap_icp_straightens_a_submap_the_odometry_bent():
+    """Scans placed by an odometry 1 deg off per step bend a submap by 5 deg at its ends; ICP outward
+    from the anchor puts every scan back within a fraction of a degree (the keyframes of the rooms loops).
+    """
+    from deep_pe_ros.geometry import rotation_about
+    from deep_pe_ros.metrics import pose_errors
+
+    rng = np.random.default_rng(0)
+    world = _box_room(rng)
+    n = 11
+    gt = np.stack([_pose(2.0 + 0.08 * i, 2.5, np.radians(4.0 * i)) for i in range(n)])
+    gt[:, 2, 3] = 1.4
+    clouds = []
+    for T in gt:
+        local = (world - T[:3, 3]) @ T[:3, :3]
+        keep = (local[:, 0] > 0.3) & (np.abs(local[:, 1]) < 1.2 * local[:, 0])     # a wide view ahead
+        clouds.append(local[keep])
+    odom = [gt[0]]
+    for i in range(1, n):
+        E = np.eye(4)
+        E[:3, :3] = rotation_about(np.array([0.2, 0.3, 1.0]), np.radians(1.0))
+        E[:3, 3] = [0.01, -0.01, 0.0]
+        odom.append(odom[-1] @ (np.linalg.inv(gt[i - 1]) @ gt[i]) @ E)
+    odom = np.stack(odom)
+    anchor, span = 5, list(range(n))
+
+    def bend(M):
+        return max(pose_errors(M[j], np.linalg.inv(gt[anchor]) @ gt[j])[0] for j in span)
+
+    plain = ex.submap_poses(clouds, odom, anchor, span, voxel=0.0)
+    refined = ex.submap_poses(clouds, odom, anchor, span, voxel=0.05)
+    assert bend(plain) > 4.0
+    assert bend(refined) < 0.5, (bend(plain), bend(refined))
+    assert np.allclose(refined[anchor], np.eye(4))
+
+
+def test_resume_digest_covers_the_keyframe_clouds():
+    from deep_pe_ros.config import preset
+
+    cfg = preset("indoor")
+    kf = ex.Keyframe(0, 0, np.eye(4), np.eye(4), np.zeros((5, 3), np.float32))
+    other = ex.Keyframe(0, 0, np.eye(4), np.eye(4), np.ones((5, 3), np.float32))
+    assert ex.verifier_identity(cfg, [kf]) == ex.verifier_identity(cfg, [kf])
+    assert ex.verifier_identity(cfg, [kf]) != ex.verifier_identity(cfg, [other])
+
+
 def test_heavy_dependencies_stay_lazy():
     code = ("import sys, deep_pe_ros.loop_closure.experiment, deep_pe_ros.loop_closure.worlds, deep_pe_ros.ros.node, "
             "deep_pe_ros.cli as c; c.build_parser(); "

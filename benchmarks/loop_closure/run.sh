@@ -1,7 +1,7 @@
 #!/usr/bin/env bash
 # The committed loop-closure report: generated loop bags (test-split seeds), the ICP / inlier gates fitted
 # on two calibration bags of other seeds, then every policy on four sequences.
-#   bash benchmarks/loop_closure/run.sh [BAGDIR]      (bags are big: ~40 MB a street, ~120 MB a ring of rooms)
+#   bash benchmarks/loop_closure/run.sh [BAGDIR]      (bags are big: ~48 MB a street, ~120 MB a ring of rooms)
 set -euo pipefail
 cd "$(dirname "$0")/../.."
 BAGS=${1:-/tmp/loop_bags}

@@ -37,8 +37,8 @@ PathLike = Union[str, Path]
 TRUE_OVERLAP = 0.3
 CAUCHY_K = 3.0          # Cauchy kernel width in whitened units (about the 95 % chi2 radius of 6 dof)
 CHI2_6_99 = 16.81       # a robust back end "kept" a loop whose whitened squared residual stays below this
-POLICIES = ("odometry", "accept_all", "icp_gate", "inlier_gate", "deep_pe", "deep_pe_fs", "deep_pe_guess",
-            "robust_cauchy", "gnc", "deep_pe_cauchy", "deep_pe_gnc", "oracle")
+POLICIES = ("odometry", "accept_all", "icp_gate", "inlier_gate", "deep_pe", "deep_pe_fs", "deep_pe_fit",
+            "deep_pe_guess", "robust_cauchy", "gnc", "deep_pe_cauchy", "deep_pe_gnc", "oracle")
 ROBUST = {"robust_cauchy": "cauchy", "gnc": "gnc", "deep_pe_cauchy": "cauchy", "deep_pe_gnc": "gnc"}
 POLICY_TEXT = {
     "odometry": "no loops (KISS-ICP only)",
@@ -47,6 +47,7 @@ POLICY_TEXT = {
     "inlier_gate": "FPFH + SC2-PCR registration; accept when the refined pose has enough inlier correspondences",
     "deep_pe": "Deep-PE registration; accept when confidence >= lambda (no free-space gate)",
     "deep_pe_fs": "Deep-PE registration; accept when not failed (confidence >= lambda and the free-space gate)",
+    "deep_pe_fit": "deep_pe_fs with lambda fitted on the calibration bags (never below the shipped lambda)",
     "deep_pe_guess": "Deep-PE score of the guess itself (~/hypothesis_confidence) >= lambda",
     "robust_cauchy": "every candidate (ICP pose) into the graph with a Cauchy kernel",
     "gnc": "every candidate (ICP pose) into the graph, GNC with truncated least squares",
@@ -87,7 +88,9 @@ class Settings:
     kiss_voxel: float = 0.8
     kiss_initial_threshold: float = 2.0   # KISS-ICP's defaults (for LiDAR); indoor: a depth camera's scale
     kiss_min_motion: float = 0.1
+    submap_icp_voxel: float = 0.0    # > 0: keyframe submaps refined by ICP at this voxel (make_keyframes)
     alias_noise: Tuple[float, float] = (1.0, 0.3)     # deg, m of the place recogniser's alignment
+    loop_lambda: Optional[float] = None  # deep_pe_fit's λ (fitted on calibration bags; None: the config's λ)
 
     @staticmethod
     def for_kind(kind: str, **over) -> "Settings":
@@ -95,7 +98,8 @@ class Settings:
             s = Settings(kind="indoor", keyframe_every=25, submap=25, radius=2.5, min_gap=6, alias_radius=1.0,
                          agree_deg=20.0, agree_m=2.5, icp_fitness=0.3, icp_rmse=0.05, min_inliers=30,
                          odom_sigma=(1.0, 0.03), loop_sigma=(1.0, 0.05), kiss_max_range=4.5, kiss_min_range=0.3,
-                         kiss_voxel=0.1, kiss_initial_threshold=0.15, kiss_min_motion=0.01, alias_noise=(2.0, 0.1))
+                         kiss_voxel=0.1, kiss_initial_threshold=0.15, kiss_min_motion=0.01, alias_noise=(2.0, 0.1),
+                         submap_icp_voxel=0.025)
         else:
             s = Settings()
         for k, v in over.items():
@@ -201,7 +205,14 @@ class Keyframe:
 
 
 def make_keyframes(seq: Sequence_, odom: np.ndarray, s: Settings) -> List[Keyframe]:
-    """Every ``keyframe_every``-th scan; with ``submap`` > 1 the scans around it fused by the odometry."""
+    """Every ``keyframe_every``-th scan; with ``submap`` > 1 the scans around it fused into one cloud.
+
+    The fused scans are placed by the odometry, then (``submap_icp_voxel`` > 0) each is refined by
+    point-to-plane ICP against the part of the submap already built, outward from the anchor, as a
+    keyframe-based front end does before it stores a keyframe. KISS-ICP's scan-to-map steps are 0.4-0.9 deg
+    off on a narrow depth camera whose gaze sweeps; 20 of them bend a submap by several degrees, and then
+    no registration of two submaps can give the anchors' relative pose within 0.3 m.
+    """
     from ..data.pairs import voxel_down
 
     n = len(seq.clouds)
@@ -210,11 +221,9 @@ def make_keyframes(seq: Sequence_, odom: np.ndarray, s: Settings) -> List[Keyfra
     out = []
     for k, i in enumerate(range(first, n - (s.submap - 1 - half if s.submap > 1 else 0), s.keyframe_every)):
         if s.submap > 1:
-            inv = np.linalg.inv(odom[i])
-            parts = []
-            for j in range(i - half, i - half + s.submap):
-                M = inv @ odom[j]
-                parts.append(seq.clouds[j] @ M[:3, :3].T + M[:3, 3])
+            span = list(range(i - half, i - half + s.submap))
+            M = submap_poses(seq.clouds, odom, i, span, s.submap_icp_voxel)
+            parts = [seq.clouds[j] @ M[j][:3, :3].T + M[j][:3, 3] for j in span]
             cloud = voxel_down(np.concatenate(parts), 0.02)
             if len(cloud) > 40000:
                 cloud = cloud[np.random.default_rng(i).choice(len(cloud), 40000, replace=False)]
@@ -222,6 +231,50 @@ def make_keyframes(seq: Sequence_, odom: np.ndarray, s: Settings) -> List[Keyfra
             cloud = seq.clouds[i]
         out.append(Keyframe(k, i, odom[i], seq.gt[i], np.asarray(cloud, dtype=np.float32)))
     return out
+
+
+def submap_poses(clouds: Sequence[np.ndarray], odom: np.ndarray, anchor: int, span: Sequence[int],
+                 voxel: float, max_step: Tuple[float, float] = (10.0, 0.15)) -> Dict[int, np.ndarray]:
+    """Pose of every scan of ``span`` in the anchor's frame: odometry, then ICP outward from the anchor.
+
+    Each scan starts where the odometry step from its already placed neighbour puts it and is aligned to
+    the scans placed so far (their union, at ``voxel``). A refinement that moves the step by more than
+    ``max_step`` (deg, m) is not trusted (a view of one flat wall slides), and the odometry step is kept.
+    """
+    inv = np.linalg.inv(odom[anchor])
+    M = {j: inv @ odom[j] for j in span}
+    if voxel <= 0:
+        return M
+    import open3d as o3d
+
+    from ..metrics import pose_errors
+
+    reg = o3d.pipelines.registration
+    norm = o3d.geometry.KDTreeSearchParamHybrid(radius=3 * voxel, max_nn=30)
+
+    def pc(x):
+        p = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(np.asarray(x, dtype=np.float64)))
+        p = p.voxel_down_sample(voxel)
+        p.estimate_normals(norm)
+        return p
+
+    placed = {anchor: M[anchor]}
+    model = pc(clouds[anchor])
+    for side in ([j for j in span if j > anchor], [j for j in reversed(span) if j < anchor]):
+        prev = anchor
+        for j in side:
+            guess = placed[prev] @ (np.linalg.inv(odom[prev]) @ odom[j])
+            src = pc(clouds[j])
+            T = guess
+            for f in (4.0, 2.0, 1.0):
+                T = reg.registration_icp(src, model, f * voxel, T, reg.TransformationEstimationPointToPlane(),
+                                         reg.ICPConvergenceCriteria(max_iteration=30)).transformation
+            rre, rte = pose_errors(np.asarray(T), guess)
+            placed[j] = np.asarray(T) if rre <= max_step[0] and rte <= max_step[1] else guess
+            model += src.transform(placed[j])          # normals turn with the points
+            model = model.voxel_down_sample(voxel)
+            prev = j
+    return placed
 
 
 # ============================================================================================= candidates
@@ -401,15 +454,19 @@ def decide(policy: str, c: Candidate, k: Check, s: Settings, lam: float, max_vio
     if policy == "icp_gate":
         return k.icp_fitness >= s.icp_fitness and k.icp_rmse <= s.icp_rmse, k.icp_T
     if policy == "inlier_gate":
-        return k.agrees and k.inliers >= s.min_inliers, k.loop_T
-    confident = k.agrees and k.confidence >= lam
+        return k.fine_T is not None and agrees_with(k.reg_T, c.guess, s) and k.inliers >= s.min_inliers, k.loop_T
+    agrees = k.fine_T is not None and agrees_with(k.reg_T, c.guess, s)     # under this run's (fitted) bounds
+    confident = agrees and k.confidence >= lam
     if policy == "deep_pe":
         return confident, k.loop_T
+    fs_ok = k.violation is None or max_violation <= 0 or k.violation <= max_violation
     if policy in ("deep_pe_fs", "deep_pe_cauchy", "deep_pe_gnc"):   # the last two: then a robust graph
-        fs_ok = k.violation is None or max_violation <= 0 or k.violation <= max_violation
         return confident and fs_ok and not k.failed, k.loop_T
+    if policy == "deep_pe_fit":                 # λ' ≥ λ, so a failure at λ' > confidence ≥ λ is a gate's
+        lam_fit = lam if s.loop_lambda is None else max(lam, s.loop_lambda)
+        return agrees and k.confidence >= lam_fit and fs_ok and not k.failed, k.loop_T
     if policy == "deep_pe_guess":
-        return k.hypothesis_confidence >= lam, (k.loop_T if k.agrees else k.icp_T)
+        return k.hypothesis_confidence >= lam, (k.loop_T if agrees else k.icp_T)
     raise ValueError(f"policy: unknown {policy!r}")
 
 
@@ -521,9 +578,10 @@ def _cand_row(i: int, c: Candidate, k: Check, kfs: List[Keyframe]) -> list:
                if k.fine_T is not None else [""] * 18))
 
 
-def verifier_identity(cfg) -> str:
-    """Digest of everything a candidate's check depends on besides the clouds: the configuration, the
-    Deep-PE weights file and its trust head. ``--resume`` reuses rows only under the same digest.
+def verifier_identity(cfg, kfs: Sequence[Keyframe] = ()) -> str:
+    """Digest of everything a candidate's check depends on: the configuration, the Deep-PE weights file,
+    its trust head and the keyframe clouds (a change to how submaps are built changes every check).
+    ``--resume`` reuses rows only under the same digest.
     """
     import hashlib
 
@@ -531,6 +589,8 @@ def verifier_identity(cfg) -> str:
     from ..model.weights import weights_path_for
 
     h = hashlib.sha256(repr(cfg).encode())
+    for k in kfs:
+        h.update(np.ascontiguousarray(k.cloud).tobytes())
     if cfg.evaluator == "deep_pe":
         w = weights_path_for(cfg)
         h.update(w.read_bytes() if w.exists() else str(w).encode())
@@ -669,7 +729,7 @@ def run_sequence(bag: PathLike, out: PathLike, topic: str = "/points", gt_topic:
     if limit is not None:
         cands = cands[:limit]
     checks: List[Check] = []
-    ident = verifier_identity(cfg)
+    ident = verifier_identity(cfg, kfs)
     same_verifier = (out / "verifier.txt").exists() and (out / "verifier.txt").read_text().strip() == ident
     prior = reusable_rows(out / "candidates.csv", cands, kfs) if resume and same_verifier else {}
     (out / "verifier.txt").write_text(ident + "\n")
@@ -753,9 +813,16 @@ def write_policies_csv(path: PathLike, items) -> None:
 
 
 # ============================================================================================= gates
-def fit_gates(items: List[Tuple[Candidate, Check]], kind: str, voxel: float) -> dict:
-    """Thresholds of the ICP and inlier gates from generated calibration candidates: the most recall with no
-    wrong loop accepted (the F1-best when no threshold is clean). Deep-PE's λ is not fitted: shipped 0.5.
+def fit_gates(items: List[Tuple[Candidate, Check]], kind: str, voxel: float, lam: float = 0.5,
+              max_violation: float = 0.0, agree_margin: float = 1.25) -> dict:
+    """Thresholds from generated calibration candidates, each the most recall with no wrong loop accepted
+    (the F1-best when no threshold is clean): the ICP gate, the inlier gate, and ``deep_pe_fit``'s λ (never
+    below the shipped ``lam``, which ``deep_pe`` / ``deep_pe_fs`` keep).
+
+    First the agreement bounds: how far a registration may stand from the odometry's guess is how far the
+    odometry drifted between the two ends of a true loop on the calibration drives (the largest guess
+    error, times ``agree_margin``), never tighter than the kind's defaults. KISS-ICP on the depth camera
+    drifts tens of degrees in a lap; a fixed 20 deg rejected correct registrations of later loops.
     """
     def best(values: np.ndarray, ok: np.ndarray, true: np.ndarray, higher: bool = True):
         """One threshold on ``values`` (accept >= t, or <= t): (t, recall, wrong)."""
@@ -774,17 +841,36 @@ def fit_gates(items: List[Tuple[Candidate, Check]], kind: str, voxel: float) -> 
         return best_t
 
     true = np.array([c.label == "true" for c, _ in items])
+    base = Settings.for_kind(kind)
+    drift = np.array([pose_errors(c.guess, c.T_gt) for c, _ in items]).reshape(-1, 2)
+    agree_deg, agree_m = base.agree_deg, base.agree_m
+    if true.any():
+        agree_deg = max(agree_deg, agree_margin * float(drift[true, 0].max()))
+        agree_m = max(agree_m, agree_margin * float(drift[true, 1].max()))
+    s = Settings.for_kind(kind, agree_deg=agree_deg, agree_m=agree_m)
+    agrees = np.array([k.fine_T is not None and agrees_with(k.reg_T, c.guess, s) for c, k in items])
     icp_ok = np.array([loop_correct(k.icp_T, c, kind, voxel) for c, k in items])
-    reg_ok = np.array([k.agrees and loop_correct(k.loop_T, c, kind, voxel) for c, k in items])
+    reg_ok = np.array([loop_correct(k.loop_T, c, kind, voxel) for c, k in items]) & agrees
     fit = np.array([k.icp_fitness for _, k in items])
     rmse = np.array([k.icp_rmse for _, k in items])
-    inl = np.array([k.inliers if k.agrees else -1 for _, k in items], dtype=np.float64)
+    inl = np.where(agrees, [k.inliers for _, k in items], -np.inf).astype(np.float64)
     # ICP: the fitness threshold first, then the tightest RMSE bound that keeps its accepted loops clean.
     t_fit = best(fit, icp_ok, true)
     sel = fit >= t_fit if t_fit is not None else np.ones(len(items), bool)
     t_rmse = best(np.where(sel, rmse, np.inf), icp_ok, true & sel, higher=False)
-    return {"icp_fitness": t_fit, "icp_rmse": t_rmse, "min_inliers": None if (t := best(inl, reg_ok, true)) is None
-            else int(t), "fitted_on": int(len(items))}
+    # deep_pe_fit: what deep_pe_fs would accept at any λ >= lam (agreeing, free space and gates passed).
+    fs_ok = np.array([k.violation is None or max_violation <= 0 or k.violation <= max_violation for _, k in items])
+    passed = np.array([not k.failed for _, k in items])       # at the shipped λ: above it, and every gate
+    conf = np.array([k.confidence for _, k in items], dtype=np.float64)
+    eligible = agrees & fs_ok & passed
+    loop_lambda = lam                              # a clean calibration keeps the shipped λ
+    if (eligible & ~reg_ok).any():
+        t = best(np.where(eligible, conf, -np.inf), reg_ok, true)
+        loop_lambda = lam if t is None else max(lam, t)
+    return {"icp_fitness": t_fit, "icp_rmse": t_rmse,
+            "min_inliers": None if (t := best(inl, reg_ok, true)) is None else int(t),
+            "agree_deg": agree_deg, "agree_m": agree_m,
+            "loop_lambda": loop_lambda, "fitted_on": int(len(items))}
 
 
 # ============================================================================================= CLI
@@ -839,14 +925,16 @@ def run_experiment(bags_: Sequence[PathLike], out: PathLike, calibration_bags: S
     summaries = []
     with intr:
         cal: Dict[str, list] = {}
+        cal_cfg: Dict[str, Tuple[float, float]] = {}
         for b in calibration_bags:
             if intr.hit:
                 break
             r = _run_one(b, out / "calibration" / Path(b).name.replace(".", "_"), topic, gt_topic, kind, lam, device,
                          None, limit, False, progress, intr, workers, address, resume)
             cal.setdefault(r.kind, []).extend(r.rows)
+            cal_cfg[r.kind] = (r.summary["lambda"], r.summary["max_violation"])
         for k, items in cal.items():
-            gates[k] = fit_gates(items, k, 0.05 if k == "indoor" else 0.3)
+            gates[k] = fit_gates(items, k, 0.05 if k == "indoor" else 0.3, *cal_cfg[k])
         if gates:
             (out / "gates.json").write_text(json.dumps(gates, indent=1))
         for b in bags_:

@@ -23,7 +23,7 @@ from __future__ import annotations
 import json
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Dict, List, Optional, Union
+from typing import Dict, List, Optional, Tuple, Union
 
 import numpy as np
 
@@ -184,6 +184,39 @@ def _sweep(lidar, scene, P_prev: np.ndarray, P: np.ndarray, rng, beams: np.ndarr
     return np.concatenate(out)
 
 
+def u_turn(p0: np.ndarray, p1: np.ndarray, road_half: float, step: float, swerve: float = 8.0,
+           margin: float = 0.8) -> Tuple[np.ndarray, np.ndarray]:
+    """Positions and headings of a car's U-turn from ``p0`` (end of the outbound lane) into the return lane
+    at ``p1``, every ``step`` metres, the two ends excluded.
+
+    A car cannot turn on the spot: it swerves to the outer edge of the road over ``swerve`` metres, turns on
+    a circle as wide as the road allows (``margin`` of the half-width), and swerves back into the return
+    lane. An ellipse between the two lanes (2 m apart) would have a 0.2 m turning radius at its tip, 35 deg
+    of yaw between two scans: no odometry can follow that, and no car drives it.
+    """
+    p0, p1 = np.asarray(p0, dtype=np.float64), np.asarray(p1, dtype=np.float64)
+    lat = (p1 - p0) / np.linalg.norm(p1 - p0)
+    fwd = np.array([lat[1], -lat[0]])
+    r = 0.5 * float(np.linalg.norm(p1 - p0))
+    R = max(r + 0.5, margin * road_half)              # turning radius, centred between the lanes
+    u = np.linspace(0.0, swerve, 400)
+    bend = 0.5 * (R - r) * (1.0 - np.cos(np.pi * u / swerve))
+    phi = np.linspace(-0.5 * np.pi, 0.5 * np.pi, 800)
+    uv = np.concatenate([np.stack([u, -bend], 1),                                   # swerve out
+                         np.stack([swerve + R * np.cos(phi), r + R * np.sin(phi)], 1),  # the turn
+                         np.stack([u[::-1], 2 * r + bend[::-1]], 1)])                  # swerve back in
+    xy = p0 + uv[:, :1] * fwd + uv[:, 1:] * lat
+    arc = np.concatenate([[0.0], np.cumsum(np.linalg.norm(np.diff(xy, axis=0), axis=1))])
+    n = max(6, int(np.ceil(arc[-1] / step)) - 1)
+    s = np.linspace(0.0, arc[-1], n + 2)[1:-1]
+    pos = np.stack([np.interp(s, arc, xy[:, 0]), np.interp(s, arc, xy[:, 1])], 1)
+    e = 0.05                                                                       # heading: the tangent
+    ahead = np.stack([np.interp(s + e, arc, xy[:, 0]), np.interp(s + e, arc, xy[:, 1])], 1)
+    behind = np.stack([np.interp(s - e, arc, xy[:, 0]), np.interp(s - e, arc, xy[:, 1])], 1)
+    d = ahead - behind
+    return pos, np.arctan2(d[:, 1], d[:, 0])
+
+
 def street_sequence(seed: int = 0, length: float = 100.0, step: float = 1.0, alias: bool = True,
                     keyframe_every: int = 3, turn_step: float = 0.35) -> LoopSequence:
     """A drive of ``length`` metres down a street and back; scans every ``step`` metres (``turn_step``
@@ -212,16 +245,9 @@ def street_sequence(seed: int = 0, length: float = 100.0, step: float = 1.0, ali
     xs = np.arange(x0, x0 + length + 1e-9, step)
     out = drive_poses(street, xs, rng, lane=-0.3)
     back = drive_poses(street, xs[::-1], rng, lane=0.3) @ _frame(_rz(np.pi), [0, 0, 0])
-    # U-turn: half an ellipse ahead of the end, from the outbound lane into the return lane.
-    p0, p1 = out[-1, :2, 3], back[0, :2, 3]
-    lat = (p1 - p0) / np.linalg.norm(p1 - p0)
-    fwd = np.array([lat[1], -lat[0]])
-    r, b = 0.5 * np.linalg.norm(p1 - p0), 6.0
-    n_turn = max(6, int(np.ceil(0.5 * np.pi * (r + b) / turn_step)))
-    th = np.linspace(0.0, np.pi, n_turn + 2)[1:-1]
-    pos = 0.5 * (p0 + p1) - r * np.cos(th)[:, None] * lat + b * np.sin(th)[:, None] * fwd
-    tan = r * np.sin(th)[:, None] * lat + b * np.cos(th)[:, None] * fwd
-    turn = _ground_poses(street, pos[:, 0], pos[:, 1], np.arctan2(tan[:, 1], tan[:, 0]))
+    pos, yaw = u_turn(out[-1, :2, 3], back[0, :2, 3], street.road_half, turn_step)
+    n_turn = len(pos)
+    turn = _ground_poses(street, pos[:, 0], pos[:, 1], yaw)
     poses = np.concatenate([out, turn, back])
     dense = np.concatenate([np.linspace(a, b, 5, endpoint=False) for a, b in zip(poses[:-1, :2, 3], poses[1:, :2, 3])])
     T, cleared = _clear_path(street, V, T, dense)
