@@ -16,20 +16,6 @@ def _o3d():
     return o3d
 
 
-def fpfh(pc, radius: float, max_nn: int = 100, rows: Optional[np.ndarray] = None) -> np.ndarray:
-    """Raw FPFH (N or len(rows), 33) float64 of a legacy Open3D cloud with normals, by Open3D's tensor API.
-
-    The tensor implementation runs on every core (the legacy one on one: 52 -> 34 ms for 4k keypoints on
-    this 2-core CPU) and, in float64, gives the legacy descriptors to 1e-13. ``rows``: only those rows,
-    in the order asked. Describing every point and taking the rows is faster than the API's own
-    ``indices`` (8.0 vs 6.4 ms for Deep-PE's 256 coarse rows of 888 points: its SPFH pass is not cut).
-    """
-    o3d = _o3d()
-    t = o3d.t.geometry.PointCloud.from_legacy(pc, o3d.core.float64)
-    desc = o3d.t.pipelines.registration.compute_fpfh_feature(t, max_nn=int(max_nn), radius=float(radius)).numpy()
-    return desc if rows is None else desc[np.asarray(rows, dtype=np.int64)]
-
-
 def compute(points: np.ndarray, voxel_size: float, normal_radius: float, fpfh_radius: float,
             normal_max_nn: int = 30, fpfh_max_nn: int = 100, viewpoint: Optional[Sequence[float]] = (0, 0, 0),
             max_keypoints: int = 0, rng_seed: int = 0, what: str = "cloud") -> Features:
@@ -49,7 +35,9 @@ def compute(points: np.ndarray, voxel_size: float, normal_radius: float, fpfh_ra
     pc.estimate_normals(o3d.geometry.KDTreeSearchParamHybrid(radius=normal_radius, max_nn=normal_max_nn))
     if viewpoint is not None:
         pc.orient_normals_towards_camera_location(np.asarray(viewpoint, dtype=np.float64))
-    desc = fpfh(pc, fpfh_radius, fpfh_max_nn).astype(np.float32)
+    fpfh = o3d.pipelines.registration.compute_fpfh_feature(
+        pc, o3d.geometry.KDTreeSearchParamHybrid(radius=fpfh_radius, max_nn=fpfh_max_nn))
+    desc = np.asarray(fpfh.data, dtype=np.float32).T.copy()
     desc /= np.linalg.norm(desc, axis=1, keepdims=True) + 1e-6
     if not np.isfinite(desc).all():
         raise CloudError(f"{what}: FPFH produced non-finite values")

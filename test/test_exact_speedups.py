@@ -1,6 +1,5 @@
 """The speed-ups that must not change a single result: matching only the sampled source rows, the int8
-second-order product of SC2-PCR, Open3D FPFH for the kept coarse rows only, and Open3D's tensor FPFH (on
-every core) for its legacy one.
+second-order product of SC2-PCR, and Open3D FPFH for the kept coarse rows only.
 """
 
 import numpy as np
@@ -69,28 +68,6 @@ def test_coarse_fpfh_of_kept_rows_equals_the_full_pass_in_their_order():
     n_rows, d_rows = _fpfh(pts, 0.1, 0.25, (0.5, 0.5, 2.0), rows=rows)
     np.testing.assert_array_equal(n_rows, n_all)
     np.testing.assert_allclose(d_rows, d_all[rows], atol=1e-6)
-
-
-def test_fpfh_on_every_core_equals_open3ds_legacy_fpfh():
-    """The tensor-API FPFH (both cores) against the legacy one the shipped weights were trained with."""
-    import open3d as o3d
-
-    from deep_pe_ros.features import fpfh
-
-    rng = np.random.default_rng(5)
-    pts = rng.uniform(0, 1, (3000, 3))
-    pts[:1200, 2] = 0.0
-    pts[1200:2000, 0] = 0.0
-    pts[2000:, :] = 0.5 + 0.2 * pts[2000:] / np.linalg.norm(pts[2000:], axis=1, keepdims=True)   # a sphere
-    pc = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(pts))
-    pc.estimate_normals(o3d.geometry.KDTreeSearchParamHybrid(radius=0.1, max_nn=30))
-    legacy = np.asarray(o3d.pipelines.registration.compute_fpfh_feature(
-        pc, o3d.geometry.KDTreeSearchParamHybrid(radius=0.2, max_nn=100)).data).T
-    got = fpfh(pc, 0.2, 100)
-    assert got.shape == legacy.shape == (3000, 33)
-    np.testing.assert_allclose(got, legacy, rtol=0, atol=1e-9 * np.abs(legacy).max())
-    rows = rng.choice(3000, 50, replace=False)
-    np.testing.assert_array_equal(fpfh(pc, 0.2, 100, rows), got[rows])
 
 
 def _has_cuda() -> bool:

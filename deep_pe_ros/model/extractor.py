@@ -87,17 +87,24 @@ def _fpfh(points: np.ndarray, normal_radius: float, fpfh_radius: float, viewpoin
           rows: Optional[np.ndarray] = None):
     """Oriented normals of every point and unit-norm FPFH of ``rows`` (all when None), by Open3D.
 
-    The rows get exactly the descriptors a full pass gives (``features.fpfh``), for a fraction of its time.
+    Describing only the rows that are kept skips Open3D's final weighting for the others (its SPFH
+    pass still covers their neighbourhoods); the rows get exactly the descriptors a full pass gives.
     """
     import open3d as o3d
-
-    from ..features import fpfh
 
     pc = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(points.astype(np.float64)))
     pc.estimate_normals(o3d.geometry.KDTreeSearchParamHybrid(radius=normal_radius, max_nn=30))
     if viewpoint is not None:
         pc.orient_normals_towards_camera_location(np.asarray(viewpoint, dtype=np.float64))
-    desc = fpfh(pc, fpfh_radius, max_nn, rows).astype(np.float32)
+    search = o3d.geometry.KDTreeSearchParamHybrid(radius=fpfh_radius, max_nn=max_nn)
+    reg = o3d.pipelines.registration
+    if rows is None:
+        desc = np.asarray(reg.compute_fpfh_feature(pc, search).data, dtype=np.float32).T.copy()
+    else:       # Open3D returns the rows in ascending index order, whatever order they are asked in
+        rows = np.asarray(rows, np.int64)
+        asc = np.unique(rows)
+        desc = np.asarray(reg.compute_fpfh_feature(pc, search, asc.tolist()).data, dtype=np.float32).T
+        desc = desc[np.searchsorted(asc, rows)].copy()
     desc /= np.linalg.norm(desc, axis=1, keepdims=True) + 1e-6
     return np.asarray(pc.normals, dtype=np.float32), np.nan_to_num(desc)
 
