@@ -883,7 +883,8 @@ def add_cli(sub) -> None:
     p.add_argument("bags", nargs="+", help="bag directories (or .mcap / .db3 files) from deep-pe make-bag --loop")
     p.add_argument("--out", required=True, help="output directory")
     p.add_argument("--calibration-bags", nargs="+", default=[], help="generated bags (other seeds) the ICP and "
-                   "inlier gates are fitted on; without them the gates keep their defaults")
+                   "inlier gates, the agreement bounds and deep_pe_fit's lambda are fitted on; without them "
+                   "they keep their defaults")
     p.add_argument("--topic", default="/points", help="cloud topic (default /points)")
     p.add_argument("--gt-topic", default="/gt_pose", help="ground-truth pose topic (default /gt_pose)")
     p.add_argument("--kind", choices=("indoor", "outdoor"), help="data kind (default: the bag's /loop_world)")
