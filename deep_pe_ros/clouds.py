@@ -68,8 +68,7 @@ def load(path: str | Path, frame: str = "", key: Optional[str] = None) -> Cloud:
 
     ``FILE.npz:KEY`` picks an array of an ``.npz`` (e.g. ``pair.npz:tgt`` of a generated pair file).
     """
-    p, spec_key = split_spec(path) if key is None else (Path(path), None)
-    key = key if key is not None else spec_key
+    p, key = split_spec(path) if key is None else (Path(path), key)
     if not p.exists():
         raise CloudError(f"{p}: no such file")
     if p.is_dir():

@@ -16,14 +16,10 @@ def _o3d():
     return o3d
 
 
-def compute(points: np.ndarray, voxel_size: float, normal_radius: float, fpfh_radius: float,
-            normal_max_nn: int = 30, fpfh_max_nn: int = 100, viewpoint: Optional[Sequence[float]] = (0, 0, 0),
-            max_keypoints: int = 0, rng_seed: int = 0, what: str = "cloud") -> Features:
-    """Down-sample at ``voxel_size`` and describe each keypoint with a unit-norm 33-D FPFH.
-
-    Normals are oriented toward ``viewpoint`` (the sensor origin): Open3D leaves their sign arbitrary,
-    and consistent signs roughly triple the inlier ratio of FPFH matches on real scans.
-    """
+def keypoint_cloud(points: np.ndarray, voxel_size: float, normal_radius: float, normal_max_nn: int = 30,
+                   viewpoint: Optional[Sequence[float]] = (0, 0, 0), max_keypoints: int = 0, rng_seed: int = 0,
+                   what: str = "cloud"):
+    """The keypoints ``compute`` describes, as an Open3D cloud with its (float64) oriented normals."""
     o3d = _o3d()
     xyz = voxel_downsample(points, voxel_size)
     check_extent(xyz, voxel_size, what)
@@ -35,6 +31,20 @@ def compute(points: np.ndarray, voxel_size: float, normal_radius: float, fpfh_ra
     pc.estimate_normals(o3d.geometry.KDTreeSearchParamHybrid(radius=normal_radius, max_nn=normal_max_nn))
     if viewpoint is not None:
         pc.orient_normals_towards_camera_location(np.asarray(viewpoint, dtype=np.float64))
+    return xyz, pc
+
+
+def compute(points: np.ndarray, voxel_size: float, normal_radius: float, fpfh_radius: float,
+            normal_max_nn: int = 30, fpfh_max_nn: int = 100, viewpoint: Optional[Sequence[float]] = (0, 0, 0),
+            max_keypoints: int = 0, rng_seed: int = 0, what: str = "cloud") -> Features:
+    """Down-sample at ``voxel_size`` and describe each keypoint with a unit-norm 33-D FPFH.
+
+    Normals are oriented toward ``viewpoint`` (the sensor origin): Open3D leaves their sign arbitrary,
+    and consistent signs roughly triple the inlier ratio of FPFH matches on real scans.
+    """
+    o3d = _o3d()
+    xyz, pc = keypoint_cloud(points, voxel_size, normal_radius, normal_max_nn, viewpoint, max_keypoints, rng_seed,
+                             what)
     fpfh = o3d.pipelines.registration.compute_fpfh_feature(
         pc, o3d.geometry.KDTreeSearchParamHybrid(radius=fpfh_radius, max_nn=fpfh_max_nn))
     desc = np.asarray(fpfh.data, dtype=np.float32).T.copy()

@@ -1,7 +1,7 @@
 """Open3D's tensor-API FPFH (every core) against the legacy FPFH the pipeline uses (one core).
 
 For the real 3DMatch pair and every pair of a folder, the script computes each cloud's keypoints and
-normals as ``features.compute`` does, then the FPFH both ways. It prints:
+normals as ``features.compute`` does (``features.keypoint_cloud``), then the FPFH both ways. It prints:
 - the median time of each FPFH per cloud;
 - how many descriptor rows differ;
 - how many pairs get other correspondences.
@@ -43,16 +43,10 @@ def both(points: np.ndarray, cfg, repeats: int = 3):
     """
     import open3d as o3d
 
-    from deep_pe_ros.clouds import voxel_downsample
+    from deep_pe_ros.features import keypoint_cloud
 
-    xyz = voxel_downsample(points, cfg.voxel_size)
-    if cfg.max_keypoints and len(xyz) > cfg.max_keypoints:
-        keep = np.sort(np.random.default_rng(cfg.seed).choice(len(xyz), cfg.max_keypoints, replace=False))
-        xyz = xyz[keep]
-    pc = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(xyz.astype(np.float64)))
-    pc.estimate_normals(o3d.geometry.KDTreeSearchParamHybrid(radius=cfg.normal_radius, max_nn=cfg.normal_max_nn))
-    if cfg.orient_normals:
-        pc.orient_normals_towards_camera_location(np.asarray(cfg.viewpoint, dtype=np.float64))
+    xyz, pc = keypoint_cloud(points, cfg.voxel_size, cfg.normal_radius, cfg.normal_max_nn,
+                             cfg.viewpoint if cfg.orient_normals else None, cfg.max_keypoints, cfg.seed)
     search = o3d.geometry.KDTreeSearchParamHybrid(radius=cfg.fpfh_radius, max_nn=cfg.fpfh_max_nn)
     tp = o3d.t.geometry.PointCloud.from_legacy(pc, o3d.core.float64)
     leg, t_leg = _ms(lambda: np.asarray(o3d.pipelines.registration.compute_fpfh_feature(pc, search).data).T,

@@ -245,32 +245,16 @@ def submap_poses(clouds: Sequence[np.ndarray], odom: np.ndarray, anchor: int, sp
     M = {j: inv @ odom[j] for j in span}
     if voxel <= 0:
         return M
-    import open3d as o3d
-
-    from ..metrics import pose_errors
-
-    reg = o3d.pipelines.registration
-    norm = o3d.geometry.KDTreeSearchParamHybrid(radius=3 * voxel, max_nn=30)
-
-    def pc(x):
-        p = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(np.asarray(x, dtype=np.float64)))
-        p = p.voxel_down_sample(voxel)
-        p.estimate_normals(norm)
-        return p
-
     placed = {anchor: M[anchor]}
-    model = pc(clouds[anchor])
+    model = _o3d_cloud(clouds[anchor], voxel)
     for side in ([j for j in span if j > anchor], [j for j in reversed(span) if j < anchor]):
         prev = anchor
         for j in side:
             guess = placed[prev] @ (np.linalg.inv(odom[prev]) @ odom[j])
-            src = pc(clouds[j])
-            T = guess
-            for f in (4.0, 2.0, 1.0):
-                T = reg.registration_icp(src, model, f * voxel, T, reg.TransformationEstimationPointToPlane(),
-                                         reg.ICPConvergenceCriteria(max_iteration=30)).transformation
-            rre, rte = pose_errors(np.asarray(T), guess)
-            placed[j] = np.asarray(T) if rre <= max_step[0] and rte <= max_step[1] else guess
+            src = _o3d_cloud(clouds[j], voxel)
+            T = _icp(src, model, guess, voxel, (4.0, 2.0, 1.0))
+            rre, rte = pose_errors(T, guess)
+            placed[j] = T if rre <= max_step[0] and rte <= max_step[1] else guess
             model += src.transform(placed[j])          # normals turn with the points
             model = model.voxel_down_sample(voxel)
             prev = j
@@ -394,25 +378,40 @@ class Check:
         return self.reg_T if self.fine_T is None else self.fine_T
 
 
+def _o3d_cloud(x: np.ndarray, voxel: float):
+    """An Open3D cloud of ``x`` at ``voxel`` with normals (3 voxels, 30 neighbours), for point-to-plane ICP."""
+    import open3d as o3d
+
+    p = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(np.asarray(x, dtype=np.float64))).voxel_down_sample(voxel)
+    p.estimate_normals(o3d.geometry.KDTreeSearchParamHybrid(radius=3 * voxel, max_nn=30))
+    return p
+
+
+def _icp(src, tgt, T: np.ndarray, voxel: float, factors: Sequence[float]) -> np.ndarray:
+    """Point-to-plane ICP of two ``_o3d_cloud``s from T, one 30-iteration run per threshold (voxels)."""
+    import open3d as o3d
+
+    reg = o3d.pipelines.registration
+    T = np.asarray(T, dtype=np.float64)
+    for f in factors:
+        T = reg.registration_icp(src, tgt, f * voxel, T, reg.TransformationEstimationPointToPlane(),
+                                 reg.ICPConvergenceCriteria(max_iteration=30)).transformation
+    return np.asarray(T)
+
+
 def icp_from_guess(src: np.ndarray, tgt: np.ndarray, guess: np.ndarray, voxel: float):
     """Open3D point-to-plane ICP from the guess, coarse to fine (6, 3, 1.5 voxels); (T, fitness, rmse)."""
     import open3d as o3d
 
-    reg = o3d.pipelines.registration
+    s, t = _o3d_cloud(src, voxel), _o3d_cloud(tgt, voxel)
+    T = _icp(s, t, guess, voxel, (6.0, 3.0, 1.5))
+    ev = o3d.pipelines.registration.evaluate_registration(s, t, 1.5 * voxel, T)
+    return T, float(ev.fitness), float(ev.inlier_rmse)
 
-    def pc(x):
-        p = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(np.asarray(x, dtype=np.float64)))
-        p = p.voxel_down_sample(voxel)
-        p.estimate_normals(o3d.geometry.KDTreeSearchParamHybrid(radius=3 * voxel, max_nn=30))
-        return p
 
-    s, t = pc(src), pc(tgt)
-    T = np.asarray(guess, dtype=np.float64)
-    for f in (6.0, 3.0, 1.5):
-        T = reg.registration_icp(s, t, f * voxel, T, reg.TransformationEstimationPointToPlane(),
-                                 reg.ICPConvergenceCriteria(max_iteration=30)).transformation
-    ev = reg.evaluate_registration(s, t, 1.5 * voxel, T)
-    return np.asarray(T), float(ev.fitness), float(ev.inlier_rmse)
+def registration_agrees(k: Check, c: Candidate, s: Settings) -> bool:
+    """A registration was made (its ICP refinement exists) and agrees with the guess under ``s``'s bounds."""
+    return k.fine_T is not None and agrees_with(k.reg_T, c.guess, s)
 
 
 def agrees_with(T: np.ndarray, guess: np.ndarray, s: Settings) -> bool:
@@ -454,8 +453,8 @@ def decide(policy: str, c: Candidate, k: Check, s: Settings, lam: float, max_vio
     if policy == "icp_gate":
         return k.icp_fitness >= s.icp_fitness and k.icp_rmse <= s.icp_rmse, k.icp_T
     if policy == "inlier_gate":
-        return k.fine_T is not None and agrees_with(k.reg_T, c.guess, s) and k.inliers >= s.min_inliers, k.loop_T
-    agrees = k.fine_T is not None and agrees_with(k.reg_T, c.guess, s)     # under this run's (fitted) bounds
+        return registration_agrees(k, c, s) and k.inliers >= s.min_inliers, k.loop_T
+    agrees = registration_agrees(k, c, s)        # under this run's (fitted) bounds, not the stored flag
     confident = agrees and k.confidence >= lam
     if policy == "deep_pe":
         return confident, k.loop_T
@@ -848,7 +847,7 @@ def fit_gates(items: List[Tuple[Candidate, Check]], kind: str, voxel: float, lam
         agree_deg = max(agree_deg, agree_margin * float(drift[true, 0].max()))
         agree_m = max(agree_m, agree_margin * float(drift[true, 1].max()))
     s = Settings.for_kind(kind, agree_deg=agree_deg, agree_m=agree_m)
-    agrees = np.array([k.fine_T is not None and agrees_with(k.reg_T, c.guess, s) for c, k in items])
+    agrees = np.array([registration_agrees(k, c, s) for c, k in items])
     icp_ok = np.array([loop_correct(k.icp_T, c, kind, voxel) for c, k in items])
     reg_ok = np.array([loop_correct(k.loop_T, c, kind, voxel) for c, k in items]) & agrees
     fit = np.array([k.icp_fitness for _, k in items])

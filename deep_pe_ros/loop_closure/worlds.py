@@ -209,12 +209,12 @@ def u_turn(p0: np.ndarray, p1: np.ndarray, road_half: float, step: float, swerve
     arc = np.concatenate([[0.0], np.cumsum(np.linalg.norm(np.diff(xy, axis=0), axis=1))])
     n = max(6, int(np.ceil(arc[-1] / step)) - 1)
     s = np.linspace(0.0, arc[-1], n + 2)[1:-1]
-    pos = np.stack([np.interp(s, arc, xy[:, 0]), np.interp(s, arc, xy[:, 1])], 1)
-    e = 0.05                                                                       # heading: the tangent
-    ahead = np.stack([np.interp(s + e, arc, xy[:, 0]), np.interp(s + e, arc, xy[:, 1])], 1)
-    behind = np.stack([np.interp(s - e, arc, xy[:, 0]), np.interp(s - e, arc, xy[:, 1])], 1)
-    d = ahead - behind
-    return pos, np.arctan2(d[:, 1], d[:, 0])
+
+    def at(q: np.ndarray) -> np.ndarray:                                           # the path at arc length q
+        return np.stack([np.interp(q, arc, xy[:, 0]), np.interp(q, arc, xy[:, 1])], 1)
+
+    d = at(s + 0.05) - at(s - 0.05)                                                # heading: the tangent
+    return at(s), np.arctan2(d[:, 1], d[:, 0])
 
 
 def street_sequence(seed: int = 0, length: float = 100.0, step: float = 1.0, alias: bool = True,
