@@ -59,7 +59,8 @@ def test_object_pairs_in_bin_and_fields(name, bin, request):
             assert 500 <= len(pts) <= 40000 and np.isfinite(pts).all()
             assert (pts[:, 2] > 0.05).all()  # scanner frame: in front of the camera, z forward
             assert np.linalg.norm(pts, axis=1).max() < 1.5  # object-scale stand-off (<= 1 m)
-            assert np.ptp(pts, axis=0).max() < 0.35  # an 8-30 cm object
+            # an 8-30 cm object; a base plate reaches 1.4x its half-diagonal: at most 0.6 m across
+            assert np.ptp(pts, axis=0).max() < 0.6
 
 
 @pytest.mark.parametrize("name", ["object_hi", "object_lo"])
@@ -100,7 +101,8 @@ def test_objects_are_smooth_closed_and_object_sized():
     for seed in range(4):
         obj = make_object(np.random.default_rng(seed))
         ext = np.ptp(obj.vertices, axis=0).max()
-        assert 0.08 <= obj.size <= 0.30 and ext <= 1.5 * obj.size
+        # the relief adds millimetres; a base plate spans up to 1.4x the object's xy diagonal (≈ 2x its size)
+        assert 0.08 <= obj.size <= 0.30 and ext <= (2.0 * obj.size if obj.plate else obj.size + 0.01)
         assert obj.vertices[:, 2].min() > -0.02  # stands on z = 0 (a base plate may reach below)
         e = obj.vertices[obj.triangles[:, [0, 1, 2]]] - obj.vertices[obj.triangles[:, [1, 2, 0]]]
         assert np.median(np.linalg.norm(e, axis=-1)) < 0.004  # finely tessellated: millimetre-smooth
@@ -229,3 +231,39 @@ def test_cli_relief_choice(tmp_path):
     args = parser.parse_args(base + ["--kind", "indoor", "--relief", "waves", "--out", str(tmp_path / "i")])
     with pytest.raises(ValueError, match="relief: only for --kind object"):
         run_cli(args)
+
+
+def test_directed_overlap_bins_by_the_sources_share(tmp_path):
+    """--overlap directed bins object pairs by the source's share seen by the target (the real dev set's
+    rule); the default keeps the larger of both directions, so existing sets do not change. "none" pairs
+    share nothing in either direction under both rules.
+    """
+    parser = argparse.ArgumentParser(prog="deep-pe")
+    add_cli(parser.add_subparsers(dest="command"))
+    base = ["data", "generate", "--kind", "object", "--split", "val", "--quiet", "--pairs-per-scene", "4"]
+    args = parser.parse_args(base + ["--pairs", "4", "--bin", "lo", "--overlap", "directed",
+                                     "--out", str(tmp_path / "d")])
+    assert run_cli(args) == 0
+    man = json.loads((tmp_path / "d" / "manifest.json").read_text())
+    assert man["params"]["overlap"] == "directed"
+    lo, hi = BINS["lo"]
+    for entry, pair in zip(man["pairs"], iter_pairs(tmp_path / "d")):
+        assert lo <= entry["overlap"] <= hi
+        assert abs(entry["overlap"] - entry["overlap_src_tgt"]) < 1e-5
+        directed = overlap_ratio(pair["src"], pair["tgt"], pair["T"], pair["voxel"], symmetric=False)
+        assert abs(directed - entry["overlap"]) < 1e-3
+    # at least one pair that the default rule would not have put in this bin: the target saw more of it
+    assert any(e["overlap_tgt_src"] > hi for e in man["pairs"])
+    args = parser.parse_args(base + ["--pairs", "2", "--bin", "none", "--overlap", "directed",
+                                     "--out", str(tmp_path / "n")])
+    assert run_cli(args) == 0
+    for e in json.loads((tmp_path / "n" / "manifest.json").read_text())["pairs"]:
+        assert max(e["overlap_src_tgt"], e["overlap_tgt_src"]) <= BINS["none"][1]
+    assert ObjectParams().overlap == "max"
+    args = parser.parse_args(["data", "generate", "--kind", "indoor", "--split", "val", "--pairs", "1", "--quiet",
+                              "--overlap", "directed", "--out", str(tmp_path / "i")])
+    with pytest.raises(ValueError, match="overlap: only for --kind object"):
+        run_cli(args)
+    with pytest.raises(ValueError, match="overlap: one of"):
+        generate("object", "val", 1, 0, tmp_path / "x", bin="lo", progress=False,
+                 params=ObjectParams(overlap="both"))

@@ -78,7 +78,10 @@ def chosen(head: TrustHead, pairs, by_confidence: bool = False):
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--weights", required=True)
-    ap.add_argument("--select", nargs="+", required=True)
+    g = ap.add_mutually_exclusive_group(required=True)
+    g.add_argument("--select", nargs="+", help="cue sets to fit the ranking weights on (listwise)")
+    g.add_argument("--select-from", help="take the ranking weights (and support radius) of this fitted head; "
+                   "only the calibration is fitted")
     ap.add_argument("--calibrate", nargs="+", required=True)
     ap.add_argument("--out")
     ap.add_argument("--preset", help="fit for this preset's data: writes WEIGHTS_STEM.PRESET.trust.json")
@@ -89,20 +92,28 @@ def main(argv=None) -> int:
     ap.add_argument("--support-deg", type=float, default=10.0)
     ap.add_argument("--support-voxels", type=float, default=6.0)
     args = ap.parse_args(argv)
-    for d in args.select + args.calibrate:
+    for d in (args.select or []) + args.calibrate:
         if "real" in Path(d).resolve().as_posix().split("/"):
             raise SystemExit(f"fit: {d} looks like real data; fit on generated sets only")
-    sel_pairs = load_cues(args.select)
     cal_pairs = load_cues(args.calibrate)
     head = TrustHead(select_w=np.zeros(len(SELECT_FEATURES)), cal_w=np.zeros(len(CALIBRATION_FEATURES)),
                      cal_b=0.0, support_deg=args.support_deg, support_voxels=args.support_voxels)
-    groups = [(shortlist_cues(head, p).select_matrix(), p["ok_sl"]) for p in sel_pairs if len(p["shortlist"])]
     init = np.zeros(len(SELECT_FEATURES))
     init[0] = 1.0                                     # start from "the network's ranking"
-    head.select_w = fit_listwise(groups, init=init)
+    if args.select_from:
+        src = TrustHead.load(args.select_from)
+        head.select_w, head.support_deg, head.support_voxels = src.select_w, src.support_deg, src.support_voxels
+        select_sets = [f"{args.select_from}: " + ", ".join(src.meta.get("select_sets", []))]
+        groups = []
+    else:
+        sel_pairs = load_cues(args.select)
+        select_sets = [str(d) for d in args.select]
+        groups = [(shortlist_cues(head, p).select_matrix(), p["ok_sl"]) for p in sel_pairs if len(p["shortlist"])]
+        head.select_w = fit_listwise(groups, init=init)
 
     def top1(w):
-        return float(np.mean([ok[int(np.argmax(X @ w))] for X, ok in groups if ok.any()]))
+        hits = [ok[int(np.argmax(X @ w))] for X, ok in groups if ok.any()]
+        return float(np.mean(hits)) if hits else None
 
     signs = None if args.free_signs else CALIBRATION_SIGNS
 
@@ -139,7 +150,7 @@ def main(argv=None) -> int:
         "flag@0.5_wrong_network": float(np.mean(raw[~y] < 0.5)) if (~y).any() else None,
     }
     head.meta = {"weights": Path(args.weights).name, "weights_sha256": file_sha256(args.weights),
-                 "select_sets": [str(d) for d in args.select], "calibrate_sets": [str(d) for d in args.calibrate],
+                 "select_sets": select_sets, "calibrate_sets": [str(d) for d in args.calibrate],
                  "l2": args.l2, "logit_jitter": args.logit_jitter,
                  "signs": None if args.free_signs else list(CALIBRATION_SIGNS), "fit": report}
     out = Path(args.out) if args.out else head_path_for(args.weights, args.preset)

@@ -16,21 +16,21 @@ $G --kind outdoor --split train --pairs 20 --seed 20000 --bin none --out dataset
 $G --kind outdoor --split val --pairs 30 --seed 0 --out datasets/val_outdoor/outdoor
 $G --kind outdoor --split val --pairs 10 --seed 20000 --bin none --out datasets/val_outdoor/outdoor_none
 # object scans: the wave-relief sets (the generator before 2026-12-16, byte-identical with --relief waves) that
-# the shipped object head is calibrated on, and the scattered-bump sets (the default now) of its runner-ups
+# the shipped object head is calibrated on, and the scattered-bump sets (the default of 2026-12-16) of its runner-ups
 W="--relief waves"
 $G --kind object --split val --pairs 40 --seed 0 --bin lo --out datasets/val_object/object_lo $W
 $G --kind object --split val --pairs 30 --seed 10000 --bin hi --out datasets/val_object/object_hi $W
 $G --kind object --split val --pairs 16 --seed 20000 --bin none --out datasets/val_object/object_none $W
 $G --kind object --split val --pairs 60 --seed 30000 --bin hi --out datasets/val_object/object_hi2 $W
 $G --kind object --split val --pairs 60 --seed 40000 --bin lo --out datasets/val_object/object_lo2 $W
-$G --kind object --split train --pairs 240 --seed 0 --bin lo --out datasets/train_object2/object_lo
-$G --kind object --split train --pairs 160 --seed 10000 --bin hi --out datasets/train_object2/object_hi
-$G --kind object --split train --pairs 40 --seed 20000 --bin none --out datasets/train_object2/object_none
-$G --kind object --split val --pairs 40 --seed 0 --bin lo --out datasets/val_object2/object_lo
-$G --kind object --split val --pairs 30 --seed 10000 --bin hi --out datasets/val_object2/object_hi
-$G --kind object --split val --pairs 16 --seed 20000 --bin none --out datasets/val_object2/object_none
-$G --kind object --split val --pairs 60 --seed 30000 --bin hi --out datasets/val_object2/object_hi2
-$G --kind object --split val --pairs 60 --seed 40000 --bin lo --out datasets/val_object2/object_lo2
+$G --kind object --split train --pairs 240 --seed 0 --bin lo --out datasets/train_object2/object_lo --relief bumps
+$G --kind object --split train --pairs 160 --seed 10000 --bin hi --out datasets/train_object2/object_hi --relief bumps
+$G --kind object --split train --pairs 40 --seed 20000 --bin none --out datasets/train_object2/object_none --relief bumps
+$G --kind object --split val --pairs 40 --seed 0 --bin lo --out datasets/val_object2/object_lo --relief bumps
+$G --kind object --split val --pairs 30 --seed 10000 --bin hi --out datasets/val_object2/object_hi --relief bumps
+$G --kind object --split val --pairs 16 --seed 20000 --bin none --out datasets/val_object2/object_none --relief bumps
+$G --kind object --split val --pairs 60 --seed 30000 --bin hi --out datasets/val_object2/object_hi2 --relief bumps
+$G --kind object --split val --pairs 60 --seed 40000 --bin lo --out datasets/val_object2/object_lo2 --relief bumps
 $G --kind outdoor --split val --pairs 30 --seed 30000 --bin lo --out datasets/val_outdoor/outdoor_lo
 # --- outdoor model: the indoor model fine-tuned on generated LiDAR pairs (incl. no-overlap negatives) -------
 $D train --data datasets/train_outdoor --val datasets/val_outdoor --out runs/outdoor_ft12.pt --epochs 12 \

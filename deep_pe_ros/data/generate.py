@@ -19,6 +19,7 @@ from .objects import RELIEFS
 from .pairs import (
     BINS,
     OUTDOOR_NONE_DISTANCE,
+    OVERLAP_RULES,
     VOXEL,
     IndoorParams,
     ObjectParams,
@@ -172,7 +173,11 @@ def add_cli(subparsers) -> None:
     g.add_argument("--overlap-max", type=float, default=None, help="override the bin's upper overlap bound")
     g.add_argument("--pairs-per-scene", type=int, default=None, help="pairs drawn from one room / drive / object (4)")
     g.add_argument("--relief", choices=RELIEFS, default=None,
-                   help="object surface relief: bumps (default) or waves (the object generator before 2026-12-16)")
+                   help="object surface relief: fine (default), bumps (the object generator of 2026-12-16) or "
+                   "waves (before 2026-12-16)")
+    g.add_argument("--overlap", choices=OVERLAP_RULES, default=None,
+                   help="object pairs: the overlap that bins a pair, max of both directions (default) or directed "
+                   "(src -> tgt, the share of the source the target also saw: the rule of the real dev set)")
     g.add_argument("--quiet", action="store_true", help="no progress bar")
     p.set_defaults(func=run_cli)
 
@@ -182,10 +187,11 @@ def run_cli(args) -> int:
     if getattr(args, "data_command", None) != "generate":
         raise ValueError("data: use `deep-pe data generate ...`")
     params = None
-    if args.relief is not None:
+    knobs = {k: v for k, v in (("relief", args.relief), ("overlap", args.overlap)) if v is not None}
+    if knobs:
         if args.kind != "object":
-            raise ValueError("relief: only for --kind object")
-        params = ObjectParams(relief=args.relief)
+            raise ValueError(f"{', '.join(knobs)}: only for --kind object")
+        params = ObjectParams(**knobs)
     out = generate(args.kind, args.split, args.pairs, args.seed, args.out, bin=args.bin,
                    progress=not args.quiet, overlap_min=args.overlap_min, overlap_max=args.overlap_max,
                    pairs_per_scene=args.pairs_per_scene, params=params)

@@ -235,14 +235,20 @@ def surface_bumps(rng: np.random.Generator, V: np.ndarray, F: np.ndarray, radius
     return V + vertex_normals(V, F) * h[:, None]
 
 
-RELIEFS = ("bumps", "waves")
+RELIEFS = ("fine", "bumps", "waves")
+# "fine": bumps of 1-4 mm radius, 0.3-0.8 radii high, one per π·(3 mm)² — small enough that a 1 cm FPFH
+# neighbourhood holds several. On 6 generated turntable objects (benchmarks/features/object_relief.py)
+# the median inlier ratio above 30 % overlap is 9.2 % (design note §12.1, real object scans: 9.7 %;
+# "bumps" 5.4 %), and a correct candidate exists in 28 % of the 10–30 % pairs ("bumps": 0 %).
+FINE_BUMPS = {"radius": (0.001, 0.004), "height": (0.3, 0.8), "spacing": 0.003}
 
 
 def make_object(rng: np.random.Generator, size_range: tuple = (0.08, 0.30), plate_p: float = 0.3,
-                detail: tuple = (0.0003, 0.002), relief: str = "bumps") -> ObjectMesh:
+                detail: tuple = (0.0003, 0.002), relief: str = "fine") -> ObjectMesh:
     """A random object (blob, superquadric or statue) scaled to ``size_range`` metres, on z = 0, with a
-    millimetre surface relief: ``bumps`` (``surface_bumps``; the default) or ``waves`` (``surface_detail``
-    with an rms drawn from ``detail``, the generator before the bumps). ``detail`` (0, 0) = perfectly smooth.
+    millimetre surface relief: ``fine`` (``surface_bumps`` with ``FINE_BUMPS``; the default), ``bumps``
+    (``surface_bumps``' own sizes: the generator of 2026-12-16) or ``waves`` (``surface_detail`` with an
+    rms drawn from ``detail``, the generator before the bumps). ``detail`` (0, 0) = perfectly smooth.
     """
     if relief not in RELIEFS:
         raise ValueError(f"relief: one of {RELIEFS}, not {relief!r}")
@@ -269,7 +275,7 @@ def make_object(rng: np.random.Generator, size_range: tuple = (0.08, 0.30), plat
     if relief == "waves":
         V = surface_detail(rng, V, F, rms)
     elif rms > 0:
-        V = surface_bumps(rng, V, F)
+        V = surface_bumps(rng, V, F, **(FINE_BUMPS if relief == "fine" else {}))
     V[:, 2] -= V[:, 2].min()
     plate = bool(rng.random() < plate_p)
     mb = MeshBuilder()

@@ -273,6 +273,9 @@ def outdoor_scene_pairs(scene_seed: int, rng: np.random.Generator, lo: float, hi
     return out
 
 
+OVERLAP_RULES = ("max", "directed")
+
+
 @dataclass
 class ObjectParams:
     """Knobs of the object generator (recorded in the manifest)."""
@@ -281,7 +284,7 @@ class ObjectParams:
     size: tuple = (0.08, 0.30)           # largest extent of the object (m)
     plate: float = 0.3                   # probability of a flat base plate (turntable stand)
     detail: tuple = (0.0003, 0.002)      # rms of the millimetre surface relief (m, ``waves``), drawn per object
-    relief: str = "bumps"                # bumps (scattered, non-repeating) | waves (before 2026-12-16)
+    relief: str = "fine"                 # fine (1-4 mm bumps) | bumps (2026-12-16) | waves (before 2026-12-16)
     az_step_deg: tuple = (15.0, 40.0)    # turntable step, drawn per object
     elevation_deg: tuple = (-20.0, 50.0)
     rings: tuple = (1, 2)                # elevation rings per object (inclusive range)
@@ -290,6 +293,7 @@ class ObjectParams:
     min_points: int = 500
     pairs_per_scene: int = 4
     none_other_object: float = 0.5       # share of "none" pairs drawn between two different objects
+    overlap: str = "max"                 # the pair's overlap for binning: max of both directions | directed (src → tgt)
 
     def to_dict(self) -> dict:
         d = {k: getattr(self, k) for k in self.__dataclass_fields__ if k != "scanner"}
@@ -334,7 +338,9 @@ def _object_meta(obj, baseline: float) -> dict:
 
 def object_scene_pairs(scene_seed: int, rng: np.random.Generator, lo: float, hi: float, bin_name: str,
                        params: ObjectParams, n_max: int) -> list:
-    """Up to ``n_max`` scan pairs around one object with overlap in [lo, hi] (src → tgt).
+    """Up to ``n_max`` scan pairs around one object with overlap in [lo, hi]: the larger of both directions,
+    or with ``params.overlap == "directed"`` the source's share that the target saw too (how the real dev
+    set bins its pairs; under it a "10–30 %" pair may hold more of the target's side).
 
     For the ``none`` bin a share ``none_other_object`` of the pairs pairs a scan of this object with one of
     a second, different object; their T composes both scanner poses in a shared object frame (both objects
@@ -349,7 +355,10 @@ def object_scene_pairs(scene_seed: int, rng: np.random.Generator, lo: float, hi:
         for j in range(i + 1, K):
             if ok[i] and ok[j]:
                 ov[i, j], ov[j, i] = _scan_overlap(scans[i], scans[j], voxel)
-    pair_ov = np.maximum(ov, ov.T)
+    if params.overlap not in OVERLAP_RULES:
+        raise ValueError(f"overlap: one of {OVERLAP_RULES}, not {params.overlap!r}")
+    directed = params.overlap == "directed" and bin_name != "none"   # a "none" pair shares nothing either way
+    pair_ov = ov if directed else np.maximum(ov, ov.T)
     cand = [(i, j) for i in range(K) for j in range(K) if i != j and ok[i] and ok[j] and lo <= pair_ov[i, j] <= hi]
     order = _spread_order(np.array([pair_ov[c] for c in cand]), lo, hi, rng)
     n_same = n_max
