@@ -16,21 +16,21 @@ $G --kind outdoor --split train --pairs 20 --seed 20000 --bin none --out dataset
 $G --kind outdoor --split val --pairs 30 --seed 0 --out datasets/val_outdoor/outdoor
 $G --kind outdoor --split val --pairs 10 --seed 20000 --bin none --out datasets/val_outdoor/outdoor_none
 # object scans: the wave-relief sets (the generator before 2026-12-16, byte-identical with --relief waves) that
-# the shipped object head is calibrated on, and the scattered-bump sets (the default of 2026-12-16) of its runner-ups
+# the shipped object head is calibrated on, and the scattered-bump sets (the default now) of its runner-ups
 W="--relief waves"
 $G --kind object --split val --pairs 40 --seed 0 --bin lo --out datasets/val_object/object_lo $W
 $G --kind object --split val --pairs 30 --seed 10000 --bin hi --out datasets/val_object/object_hi $W
 $G --kind object --split val --pairs 16 --seed 20000 --bin none --out datasets/val_object/object_none $W
 $G --kind object --split val --pairs 60 --seed 30000 --bin hi --out datasets/val_object/object_hi2 $W
 $G --kind object --split val --pairs 60 --seed 40000 --bin lo --out datasets/val_object/object_lo2 $W
-$G --kind object --split train --pairs 240 --seed 0 --bin lo --out datasets/train_object2/object_lo --relief bumps
-$G --kind object --split train --pairs 160 --seed 10000 --bin hi --out datasets/train_object2/object_hi --relief bumps
-$G --kind object --split train --pairs 40 --seed 20000 --bin none --out datasets/train_object2/object_none --relief bumps
-$G --kind object --split val --pairs 40 --seed 0 --bin lo --out datasets/val_object2/object_lo --relief bumps
-$G --kind object --split val --pairs 30 --seed 10000 --bin hi --out datasets/val_object2/object_hi --relief bumps
-$G --kind object --split val --pairs 16 --seed 20000 --bin none --out datasets/val_object2/object_none --relief bumps
-$G --kind object --split val --pairs 60 --seed 30000 --bin hi --out datasets/val_object2/object_hi2 --relief bumps
-$G --kind object --split val --pairs 60 --seed 40000 --bin lo --out datasets/val_object2/object_lo2 --relief bumps
+$G --kind object --split train --pairs 240 --seed 0 --bin lo --out datasets/train_object2/object_lo
+$G --kind object --split train --pairs 160 --seed 10000 --bin hi --out datasets/train_object2/object_hi
+$G --kind object --split train --pairs 40 --seed 20000 --bin none --out datasets/train_object2/object_none
+$G --kind object --split val --pairs 40 --seed 0 --bin lo --out datasets/val_object2/object_lo
+$G --kind object --split val --pairs 30 --seed 10000 --bin hi --out datasets/val_object2/object_hi
+$G --kind object --split val --pairs 16 --seed 20000 --bin none --out datasets/val_object2/object_none
+$G --kind object --split val --pairs 60 --seed 30000 --bin hi --out datasets/val_object2/object_hi2
+$G --kind object --split val --pairs 60 --seed 40000 --bin lo --out datasets/val_object2/object_lo2
 $G --kind outdoor --split val --pairs 30 --seed 30000 --bin lo --out datasets/val_outdoor/outdoor_lo
 # --- outdoor model: the indoor model fine-tuned on generated LiDAR pairs (incl. no-overlap negatives) -------
 $D train --data datasets/train_outdoor --val datasets/val_outdoor --out runs/outdoor_ft12.pt --epochs 12 \
@@ -93,3 +93,37 @@ $D bench --data ../shared/data/real/dev --extra-weights deep_pe_raw=@none --extr
    --out benchmarks/real_dev
 $D bench --data datasets/test/indoor_hi datasets/test/indoor_lo datasets/test/outdoor --evaluators cc,mae,mse,fs_tcd,fsv,deep_pe \
    --extra-weights deep_pe_raw=@none --extra-weights "$NOFS" --peers "" --out benchmarks/trust_generated
+# --- 2026-12-18: object scans with the fine relief, binned by directed overlap (the dev set's rule); an object
+#     fine-tune on them (runs/object_ft3.pt) and heads for it. Measured with check.py, not shipped (see
+#     benchmarks/real_dev/README.md) ---------------------------------------------------------------------------
+G3="$G --kind object --relief fine --overlap directed"
+$G3 --split train --pairs 240 --seed 0 --bin lo --out datasets/train_object3/object_lo
+$G3 --split train --pairs 160 --seed 10000 --bin hi --out datasets/train_object3/object_hi
+$G3 --split train --pairs 40 --seed 20000 --bin none --out datasets/train_object3/object_none
+$G3 --split val --pairs 40 --seed 0 --bin lo --out datasets/val_object3/object_lo
+$G3 --split val --pairs 30 --seed 10000 --bin hi --out datasets/val_object3/object_hi
+$G3 --split val --pairs 16 --seed 20000 --bin none --out datasets/val_object3/object_none
+$G3 --split val --pairs 60 --seed 30000 --bin hi --out datasets/val_object3/object_hi2
+$G3 --split val --pairs 60 --seed 40000 --bin lo --out datasets/val_object3/object_lo2
+# the fine-tune used the first 100 hi / 180 lo / 20 none train pairs and val lo + hi + none (the session's time)
+sub() { mkdir -p "$2"; for f in $(ls "$1"/pair_*.npz | head -"$3"); do ln -sf "$(realpath "$f")" "$2"/; done; }
+sub datasets/train_object3/object_hi datasets/train_object3s/object_hi 100
+sub datasets/train_object3/object_lo datasets/train_object3s/object_lo 180
+sub datasets/train_object3/object_none datasets/train_object3s/object_none 20
+for s in object_lo object_hi object_none; do sub datasets/val_object3/$s datasets/val_object3s/$s 100; done
+$D train --data datasets/train_object3s --val datasets/val_object3s --out runs/object_ft3.pt --epochs 8 \
+    --workers 2 --threads 2 --cache runs/cache_object3 --seed 0 --init deep_pe_ros/weights/deep_pe_indoor.pt --lr 3e-4
+V3="datasets/val_object3/object_lo datasets/val_object3/object_hi datasets/val_object3/object_none"
+$P --out runs/cues3 $V3 datasets/val_object3/object_hi2 datasets/val_object3/object_lo2 ../shared/data/real/dev
+$P --out runs/cues_ft3 --weights runs/object_ft3.pt ../shared/data/real/dev $V3
+R3=runs/cues3; C3=runs/cues_ft3; OBJ_HEAD=deep_pe_ros/weights/deep_pe_indoor.object.trust.json
+$F --weights deep_pe_ros/weights/deep_pe_indoor.pt --select-from $OBJ_HEAD --calibrate $R3/val_object3_object_lo \
+   $R3/val_object3_object_hi $R3/val_object3_object_none $R3/val_object3_object_lo2 $R3/val_object3_object_hi2 \
+   --out runs/head3.object.trust.json          # the shipped network and ranking, calibrated on the fine scans
+$F --weights runs/object_ft3.pt --select $C3/val_object3_object_lo $C3/val_object3_object_hi \
+   --calibrate $C3/val_object3_object_lo $C3/val_object3_object_hi $C3/val_object3_object_none --out runs/ft3_own.object.trust.json
+$F --weights runs/object_ft3.pt --select-from $OBJ_HEAD \
+   --calibrate $C3/val_object3_object_lo $C3/val_object3_object_hi $C3/val_object3_object_none --out runs/ft3_from.object.trust.json
+K=".venv/bin/python benchmarks/trust/check.py"
+$K --head $OBJ_HEAD $R3/real_dev; $K --head runs/head3.object.trust.json $R3/real_dev; $K $R3/real_dev
+$K $C3/real_dev; for h in $OBJ_HEAD runs/ft3_own.object.trust.json runs/ft3_from.object.trust.json; do $K --head $h $C3/real_dev; done

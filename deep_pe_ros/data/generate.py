@@ -173,8 +173,8 @@ def add_cli(subparsers) -> None:
     g.add_argument("--overlap-max", type=float, default=None, help="override the bin's upper overlap bound")
     g.add_argument("--pairs-per-scene", type=int, default=None, help="pairs drawn from one room / drive / object (4)")
     g.add_argument("--relief", choices=RELIEFS, default=None,
-                   help="object surface relief: fine (default), bumps (the object generator of 2026-12-16) or "
-                   "waves (before 2026-12-16)")
+                   help="object surface relief: bumps (default), fine (1-4 mm bumps) or waves (the object "
+                   "generator before 2026-12-16)")
     g.add_argument("--overlap", choices=OVERLAP_RULES, default=None,
                    help="object pairs: the overlap that bins a pair, max of both directions (default) or directed "
                    "(src -> tgt, the share of the source the target also saw: the rule of the real dev set)")

@@ -235,20 +235,22 @@ def surface_bumps(rng: np.random.Generator, V: np.ndarray, F: np.ndarray, radius
     return V + vertex_normals(V, F) * h[:, None]
 
 
-RELIEFS = ("fine", "bumps", "waves")
-# "fine": bumps of 1-4 mm radius, 0.3-0.8 radii high, one per π·(3 mm)² — small enough that a 1 cm FPFH
-# neighbourhood holds several. On 6 generated turntable objects (benchmarks/features/object_relief.py)
-# the median inlier ratio above 30 % overlap is 9.2 % (design note §12.1, real object scans: 9.7 %;
-# "bumps" 5.4 %), and a correct candidate exists in 28 % of the 10–30 % pairs ("bumps": 0 %).
+RELIEFS = ("bumps", "fine", "waves")
+# "fine": bumps of 1-4 mm radius, 0.3-0.8 radii high, one per π·(3 mm)², so that a 1 cm FPFH
+# neighbourhood holds several. Measured against "bumps" on the same 6 objects (directed overlap,
+# benchmarks/features/object_relief.py): median inlier ratio above 30 % 9.2 vs 7.2 % (design note §12.1,
+# real object scans: 9.7 %), but a correct candidate in fewer of those pairs (83 vs 94 %) and at 10–30 %
+# about the same (0.32 vs 0.36 %; 28 vs 20 %). A network fine-tuned on it did not beat the shipped one on
+# the real dev set (benchmarks/real_dev/README.md), so "bumps" stays the default.
 FINE_BUMPS = {"radius": (0.001, 0.004), "height": (0.3, 0.8), "spacing": 0.003}
 
 
 def make_object(rng: np.random.Generator, size_range: tuple = (0.08, 0.30), plate_p: float = 0.3,
-                detail: tuple = (0.0003, 0.002), relief: str = "fine") -> ObjectMesh:
+                detail: tuple = (0.0003, 0.002), relief: str = "bumps") -> ObjectMesh:
     """A random object (blob, superquadric or statue) scaled to ``size_range`` metres, on z = 0, with a
-    millimetre surface relief: ``fine`` (``surface_bumps`` with ``FINE_BUMPS``; the default), ``bumps``
-    (``surface_bumps``' own sizes: the generator of 2026-12-16) or ``waves`` (``surface_detail`` with an
-    rms drawn from ``detail``, the generator before the bumps). ``detail`` (0, 0) = perfectly smooth.
+    millimetre surface relief: ``bumps`` (``surface_bumps``' own sizes; the default since 2026-12-16),
+    ``fine`` (``surface_bumps`` at ``FINE_BUMPS``) or ``waves`` (``surface_detail`` with an rms drawn from
+    ``detail``, the generator before the bumps). ``detail`` (0, 0) = perfectly smooth.
     """
     if relief not in RELIEFS:
         raise ValueError(f"relief: one of {RELIEFS}, not {relief!r}")

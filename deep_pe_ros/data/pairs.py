@@ -284,7 +284,7 @@ class ObjectParams:
     size: tuple = (0.08, 0.30)           # largest extent of the object (m)
     plate: float = 0.3                   # probability of a flat base plate (turntable stand)
     detail: tuple = (0.0003, 0.002)      # rms of the millimetre surface relief (m, ``waves``), drawn per object
-    relief: str = "fine"                 # fine (1-4 mm bumps) | bumps (2026-12-16) | waves (before 2026-12-16)
+    relief: str = "bumps"                # bumps (scattered, non-repeating) | fine (1-4 mm) | waves (before 2026-12-16)
     az_step_deg: tuple = (15.0, 40.0)    # turntable step, drawn per object
     elevation_deg: tuple = (-20.0, 50.0)
     rings: tuple = (1, 2)                # elevation rings per object (inclusive range)
