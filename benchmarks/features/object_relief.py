@@ -1,5 +1,5 @@
-"""Object surface relief against FPFH: plane waves (before 2026-12-16), scattered bumps (2026-12-16) and
-fine bumps (1-4 mm, the default since 2026-12-18).
+"""Object surface relief against FPFH: plane waves (before 2026-12-16), scattered bumps (the default since
+2026-12-16) and fine bumps (1-4 mm, an option since 2026-12-18).
 
 The same object scenes (seeds) are generated with each relief; every pair is registered to its
 SC2-PCR candidates with the object preset, and the script prints the FPFH correspondence inlier ratio

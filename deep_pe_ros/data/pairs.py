@@ -295,6 +295,11 @@ class ObjectParams:
     none_other_object: float = 0.5       # share of "none" pairs drawn between two different objects
     overlap: str = "max"                 # the pair's overlap for binning: max of both directions | directed (src → tgt)
 
+    def __post_init__(self) -> None:
+        # checked here, before any scene is scanned, not once per scene deep in the pair loop
+        if self.overlap not in OVERLAP_RULES:
+            raise ValueError(f"overlap: one of {OVERLAP_RULES}, not {self.overlap!r}")
+
     def to_dict(self) -> dict:
         d = {k: getattr(self, k) for k in self.__dataclass_fields__ if k != "scanner"}
         d = {k: list(v) if isinstance(v, tuple) else v for k, v in d.items()}
@@ -355,8 +360,6 @@ def object_scene_pairs(scene_seed: int, rng: np.random.Generator, lo: float, hi:
         for j in range(i + 1, K):
             if ok[i] and ok[j]:
                 ov[i, j], ov[j, i] = _scan_overlap(scans[i], scans[j], voxel)
-    if params.overlap not in OVERLAP_RULES:
-        raise ValueError(f"overlap: one of {OVERLAP_RULES}, not {params.overlap!r}")
     directed = params.overlap == "directed" and bin_name != "none"   # a "none" pair shares nothing either way
     pair_ov = ov if directed else np.maximum(ov, ov.T)
     cand = [(i, j) for i in range(K) for j in range(K) if i != j and ok[i] and ok[j] and lo <= pair_ov[i, j] <= hi]
