@@ -40,7 +40,7 @@ lint: setup
 
 test: setup
 	$(VENV)/bin/ruff check deep_pe_ros test launch_configs setup.py
-	$(VENV)/bin/pytest -q test
+	$(VENV)/bin/pytest -q --durations=15 test
 
 test-fast: setup
 	$(VENV)/bin/pytest -q -m "not ros and not slow" test

@@ -19,7 +19,7 @@ import sys
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Dict, Iterator, List, Optional, Sequence, Tuple, Union
+from typing import Any, Dict, Iterator, List, Optional, Sequence, Tuple, Union
 
 import numpy as np
 
@@ -432,8 +432,9 @@ HOLD_ENV = "DEEP_PE_REPLAY_HOLD_AFTER_PAIRS"
 
 
 def _hold(done: int) -> None:
-    """Test hook: with DEEP_PE_REPLAY_HOLD_AFTER_PAIRS=N, wait after the N-th pair until interrupted,
-    so a test can interrupt a replay mid-run deterministically, however fast the pairs register.
+    """Test hook: with DEEP_PE_REPLAY_HOLD_AFTER_PAIRS=N, wait after the N-th row this run writes (counted
+    over every bag of a fleet, so exactly N rows are on disk, whichever bag's pair came back first) until
+    interrupted: a test can interrupt a replay mid-run deterministically, however fast the pairs register.
     """
     import os
 
@@ -632,11 +633,20 @@ def _replay_task(pipe, job: tuple) -> list:
     return _register(pipe, pipe.config, *job)
 
 
+@dataclass
+class _Output:
+    """What the bags of one run share: the progress bar, the echo switch and the count of rows written."""
+
+    bar: Any
+    echo: bool
+    rows: int = 0
+
+
 class _BagRun:
     """The driver's side of one bag: writes pairs.csv in pair order as rows arrive, then the summary."""
 
-    def __init__(self, plan: ReplayPlan, bar, echo: bool):
-        self.plan, self.bar, self.echo = plan, bar, echo
+    def __init__(self, plan: ReplayPlan, output: _Output):
+        self.plan, self.output = plan, output
         self.st = _Stats()
         self.waiting: Dict[int, list] = {}
         self.next = 0
@@ -664,10 +674,12 @@ class _BagRun:
         self.st.add(*_row_stats(row, self.plan.t0_ns))   # from the text on disk: summary and CSV agree
         self.next += 1
         if hold:
-            self.bar.update(1)
-            if self.echo:
-                self.bar.write(_echo(row))
-            _hold(self.next)
+            out = self.output
+            out.rows += 1
+            out.bar.update(1)
+            if out.echo:
+                out.bar.write(_echo(row))
+            _hold(out.rows)
 
     def add(self, k: int, row: list) -> None:
         self.waiting[k] = row
@@ -724,6 +736,7 @@ def run_replays(plans: Sequence[ReplayPlan], engine=None, progress: Optional[boo
     total = sum(len(p.pairs) for p in plans)
     bar = tqdm(total=total, initial=sum(len(p.reused) for p in plans), desc="replay", unit="pair",
                disable=(not progress) if progress is not None else None, leave=False)
+    output = _Output(bar, echo)
     runs: List[_BagRun] = []
 
     def jobs():
@@ -740,7 +753,7 @@ def run_replays(plans: Sequence[ReplayPlan], engine=None, progress: Optional[boo
     interrupted = False
     try:
         with engine:
-            runs += [_BagRun(p, bar, echo) for p in plans]   # after the engine started: nothing touched before
+            runs += [_BagRun(p, output) for p in plans]   # after the engine started: nothing touched before
             for key, row in engine.imap(jobs()):
                 i, k = (int(v) for v in key.split("#"))
                 run = runs[i]
@@ -753,7 +766,7 @@ def run_replays(plans: Sequence[ReplayPlan], engine=None, progress: Optional[boo
     finally:
         bar.close()
         if len(runs) < len(plans) and interrupted:
-            runs = [_BagRun(p, bar, echo) for p in plans]
+            runs = [_BagRun(p, output) for p in plans]
         summaries = [r.finish(interrupted=interrupted or not r.complete, engine=engine.info()) for r in runs]
     return summaries
 

@@ -183,29 +183,33 @@ def test_replay_of_a_folder_of_bags_on_ray_matches_serial_and_resumes_after_ctrl
         f"replay {fleet / 'walk_0'}", f"replay {fleet / 'walk_1'}"]
     assert "fleet: 2 bags, 6 pairs, registration recall" in serial.stdout
 
-    # Ray, and Ctrl-C once the first bag's first row is written (the hold hook keeps the driver there
-    # until the signal). Which tasks were already handed out by then depends on which worker finished
-    # first, so the worker is killed only in the rerun below, where its count of retries is certain.
+    # Ray, and Ctrl-C once the run's first row is written: the hold hook counts rows over the whole fleet
+    # and keeps the driver there until the signal, so exactly one row is on disk. Which bag it belongs to
+    # depends on which worker finished first, so the test reads that off the files.
     out = tmp_path / "ray"
+    bags = ("walk_0", "walk_1")
     env = {**os.environ, EXIT_MARKER_ENV: str(tmp_path / "killed"), HOLD_ENV: "1"}
     env.pop(EXIT_KEY_ENV, None)
     cmd = [sys.executable, "-m", "deep_pe_ros.cli", "replay", str(fleet), *REPLAY, "--workers", "2", "--out", str(out)]
-    code, stdout, stderr = interrupt_after_first_row(cmd, env, out / "walk_0" / "pairs.csv")
+    code, stdout, stderr = interrupt_after_first_row(cmd, env, [out / bag / "pairs.csv" for bag in bags])
     assert code == 130, stdout + stderr
-    part = json.loads((out / "walk_0" / "summary.json").read_text())
-    assert part["interrupted"] is True and part["pairs"] >= 1 and part["engine"]["workers"] == 2
+    part = {bag: json.loads((out / bag / "summary.json").read_text()) for bag in bags}
+    assert all(s["interrupted"] is True and s["engine"]["workers"] == 2 for s in part.values()), part
+    assert sorted(s["pairs"] for s in part.values()) == [0, 1], part
+    for bag in bags:
+        assert len(_rows(out / bag / "pairs.csv")) == part[bag]["pairs"], bag   # summary and CSV agree
     assert "Traceback" not in stderr
 
-    # The rerun (Ray again, without the hold, a worker killed on the second bag's first pair) resumes
-    # after the rows written and ends equal to serial.
+    # The rerun (Ray again, without the hold, a worker killed on the second bag's second pair, which the
+    # interrupted run cannot have written) resumes after the row written and ends equal to serial.
     env.pop(HOLD_ENV)
-    env[EXIT_KEY_ENV] = "1#0"
+    env[EXIT_KEY_ENV] = "1#1"
     again = _cli("replay", fleet, *REPLAY, "--workers", "2", "--out", out, env=env)
     assert again.returncode == 0, again.stderr
     assert "resumed:" in again.stdout and "ran on Ray: 2 worker(s) on 1 node(s)" in again.stdout
-    for bag in ("walk_0", "walk_1"):
+    for bag in bags:
         assert _same(_rows(out / bag / "pairs.csv"), _rows(tmp_path / "serial" / bag / "pairs.csv")), bag
-    s = json.loads((out / "walk_0" / "summary.json").read_text())
-    assert s["resumed_pairs"] == part["pairs"] and s["interrupted"] is False
-    assert (tmp_path / "killed").read_text() == "1#0"
+        s = json.loads((out / bag / "summary.json").read_text())
+        assert s["resumed_pairs"] == part[bag]["pairs"] and s["interrupted"] is False, bag
+    assert (tmp_path / "killed").read_text() == "1#1"
     assert json.loads((out / "walk_1" / "summary.json").read_text())["engine"]["retries"] == 1
