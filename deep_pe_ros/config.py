@@ -62,6 +62,9 @@ class Config:
     weights: str = ""
     calibration: str = "auto"           # trust head: auto = the one fitted for the weights, none = raw network
     device: str = "auto"
+    # Deep-PE on the CPU: threads that score disjoint slices of the candidates at once, each on one torch
+    # thread; 0 = auto (min(2, CPU count)), 1 = serial
+    deep_pe_workers: int = 0
     seed: int = 0
     # --- sensor model (free-space / visibility reasoning; the sensor sits at the cloud frame origin
     # unless sensor_pose says otherwise) -----------------------------------------------------------
@@ -213,6 +216,7 @@ class Config:
         need(self.fsv_weight >= 0, "fsv_weight", "must be >= 0")
         need(0.0 <= self.max_violation <= 1.0, "max_violation", "must be in [0, 1] (0 = off)")
         need(1 <= self.free_space_rerank <= 64, "free_space_rerank", "must be in [1, 64] (1 = off)")
+        need(0 <= self.deep_pe_workers <= 64, "deep_pe_workers", "must be in [0, 64] (0 = auto, 1 = serial)")
         if self.sensor_model in ("pinhole", "spherical"):
             from .visibility import SensorError, sensor_from_dict
 

@@ -15,6 +15,7 @@ register_node:
     weights: ""               # "" = shipped default weights
     calibration: auto         # trust head: auto (fitted for the weights) | none (raw network) | file.trust.json
     device: auto              # auto | cpu | cuda
+    deep_pe_workers: 0        # CPU threads sharing Deep-PE scoring (0 = auto, 1 = serial)
     # free-space test (fsv evaluator, visibility models, max_violation); the camera is at the cloud
     # frame origin unless sensor_pose [x, y, z, roll, pitch, yaw] says otherwise. E.g. a 640x480 depth
     # camera: sensor_model: pinhole, sensor_width: 640, sensor_height: 480, sensor_fx: 615.0, sensor_fy: 615.0

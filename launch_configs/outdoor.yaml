@@ -15,6 +15,7 @@ register_node:
     weights: ""               # "" = shipped default weights
     calibration: auto         # trust head: auto (fitted for the weights) | none (raw network) | file.trust.json
     device: auto              # auto | cpu | cuda
+    deep_pe_workers: 0        # CPU threads sharing Deep-PE scoring (0 = auto, 1 = serial)
     # free-space test: a 64-beam spinning LiDAR (HDL-64E-like), sensor at the cloud frame origin
     sensor_model: spherical   # none | pinhole | spherical | auto
     sensor_width: 0           # px (pinhole) / azimuth bins (spherical; 0 = 360/h_res)

@@ -425,6 +425,33 @@ def test_evaluator_scores_candidates_and_reports_bad_weights(pair_ctx, tmp_path)
         DeepPEEvaluator(cfg.replace(weights=str(tmp_path / "nope.pt")))
 
 
+def test_threaded_scoring_gives_exactly_the_serial_scores(pair_ctx, tmp_path):
+    """deep_pe_workers hands runs of the scoring chunks to threads: a speed-up that must not move a
+    single bit of any confidence.
+    """
+    from deep_pe_ros.model.evaluator import DeepPEEvaluator
+
+    arch = Arch(d=32, heads=4, k=16, coarse_points=64, fine_points=512)
+    path = W.save_weights(tmp_path / "deep_pe_test.pt", make_net(arch))
+    rng = np.random.default_rng(11)
+    R, t = near_poses(rng, 75, deg=25, trans=0.3)
+    cands = Candidates(R=R, t=t, seeds=np.arange(75))
+    got = {}
+    for workers in (1, 2, 3):
+        cfg = pair_ctx.config.replace(weights=str(path), device="cpu", deep_pe_workers=workers)
+        ev = DeepPEEvaluator(cfg, chunk=20)         # 75 poses: four chunks of 18-19
+        pair_ctx.cache.clear()
+        ctx = type(pair_ctx)(source=pair_ctx.source, target=pair_ctx.target, corr=pair_ctx.corr, config=cfg)
+        got[workers] = ev.score(cands, ctx).confidence
+        assert ev.last_workers == workers
+        assert ev.score(cands.subset(np.arange(20)), ctx).confidence.shape == (20,)
+        assert ev.last_workers == 1                     # one chunk: nothing to split
+    np.testing.assert_array_equal(got[1], got[2])
+    np.testing.assert_array_equal(got[1], got[3])
+    with pytest.raises(ValueError, match="deep_pe_workers"):
+        pair_ctx.config.replace(deep_pe_workers=-1)
+
+
 @pytest.mark.skipif(not torch.cuda.is_available(), reason="no CUDA device")
 def test_cuda_matches_cpu():
     rng = np.random.default_rng(10)

@@ -8,8 +8,12 @@ embedded features, K/V projections and the query·key logit table — is compute
 from __future__ import annotations
 
 import contextlib
+import functools
 import itertools
+import os
+import threading
 import time
+from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
 
 import numpy as np
@@ -43,6 +47,11 @@ def _threads(n: int, device: torch.device):
         torch.set_num_threads(old)
 
 
+def auto_workers() -> int:
+    """CPU threads for Deep-PE when ``deep_pe_workers`` is 0: two where there are two cores."""
+    return max(1, min(2, os.cpu_count() or 1))
+
+
 class DeepPEEvaluator(Evaluator):
     """Network confidences of the candidates, turned by the trust head (when one is fitted for these
     weights, ``calibration: auto``) into calibrated confidences, which are both the score the pipeline
@@ -64,6 +73,67 @@ class DeepPEEvaluator(Evaluator):
         self.head = resolve_head(getattr(config, "calibration", "auto"), self.path, config.preset)
         self.chunk = int(chunk)
         self._token = next(_TOKENS)     # cache key of this model's per-pair encodings
+        self._pool: ThreadPoolExecutor | None = None
+        self._pool_size = 0
+        self._pool_lock = threading.Lock()
+        self.last_workers = 1           # threads the last score() used (diagnostics, tests)
+
+    def workers(self, config=None) -> int:
+        """Threads that share the CPU work of one pair (1 on CUDA: one stream does it all)."""
+        if self.device.type != "cpu":
+            return 1
+        n = int(getattr(config or self.config, "deep_pe_workers", 0) or 0)
+        return n if n > 0 else auto_workers()
+
+    def _run(self, thunks: list, workers: int) -> list:
+        """Results of ``thunks`` in order; with workers > 1 the first runs here and the others on pool
+        threads, each without gradients on ``self.threads`` intra-op threads.
+
+        Disjoint slices of independent work: every result is exactly the serial one. Python threads
+        with one torch thread each, not more torch threads: Deep-PE's ops are small, and intra-op
+        threads spend more on hand-offs than they save (see ``_threads``); these threads never wait
+        on each other until the results are joined.
+        """
+        if workers <= 1 or len(thunks) <= 1:
+            return [f() for f in thunks]
+
+        def call(f):
+            with torch.no_grad(), _threads(self.threads, self.device):
+                return f()
+
+        with self._pool_lock:
+            if self._pool_size < workers - 1:
+                if self._pool is not None:
+                    self._pool.shutdown(wait=False)
+                self._pool = ThreadPoolExecutor(max_workers=workers - 1, thread_name_prefix="deep_pe")
+                self._pool_size = workers - 1
+        futures = [self._pool.submit(call, f) for f in thunks[1:]]
+        first = call(thunks[0])
+        return [first] + [f.result() for f in futures]
+
+    def _predict(self, geom, code, R: np.ndarray, t: np.ndarray, config) -> np.ndarray:
+        """Raw confidences in chunks of ``chunk`` poses (the last one shorter), as the serial loop has
+        always made them; contiguous runs of chunks go to the workers.
+
+        A row's float result depends (by an ulp) on the batch it is computed in, so the chunks, not
+        the threads, fix the batches: any number of workers gives the serial scores bit for bit.
+        """
+        n = len(R)
+        step = max(1, self.chunk)
+        cuts = np.r_[np.arange(0, n, step), n]
+        m = len(cuts) - 1
+        workers = max(1, min(self.workers(config), m))
+        groups = np.linspace(0, m, workers + 1).round().astype(int)
+
+        def slices(g0: int, g1: int) -> np.ndarray:
+            return np.concatenate([self.model.predict(geom, R[a:b], t[a:b], b - a, code)
+                                   for a, b in zip(cuts[g0:g1], cuts[g0 + 1:g1 + 1])])
+
+        thunks = [functools.partial(slices, g0, g1) for g0, g1 in zip(groups[:-1], groups[1:])]
+        with _threads(self.threads, self.device):
+            conf = np.concatenate(self._run(thunks, workers)).astype(np.float64)
+        self.last_workers = workers
+        return conf
 
     def prepare(self, ctx, timings: dict | None = None):
         """Pose-independent state of a pair for this model (memoised in ctx.cache).
@@ -100,8 +170,7 @@ class DeepPEEvaluator(Evaluator):
         timings: dict = {}
         geom, code = self.prepare(ctx, timings)
         t0 = time.perf_counter()
-        with _threads(self.threads, self.device):
-            conf = self.model.predict(geom, candidates.R, candidates.t, self.chunk, code).astype(np.float64)
+        conf = self._predict(geom, code, np.asarray(candidates.R), np.asarray(candidates.t), ctx.config)
         timings["score"] = (time.perf_counter() - t0) * 1e3
         if not np.isfinite(conf).all():     # never hand NaN to the selector
             conf = np.nan_to_num(conf, nan=0.0)
