@@ -63,7 +63,7 @@ class Config:
     calibration: str = "auto"           # trust head: auto = the one fitted for the weights, none = raw network
     device: str = "auto"
     # Deep-PE on the CPU: threads that score disjoint slices of the candidates at once, each on one torch
-    # thread; 0 = auto (min(2, CPU count)), 1 = serial
+    # thread; 0 = auto (min(2, torch's CPU threads)), 1 = serial
     deep_pe_workers: int = 0
     seed: int = 0
     # --- sensor model (free-space / visibility reasoning; the sensor sits at the cloud frame origin

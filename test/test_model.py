@@ -429,7 +429,7 @@ def test_threaded_scoring_gives_exactly_the_serial_scores(pair_ctx, tmp_path):
     """deep_pe_workers hands runs of the scoring chunks to threads: a speed-up that must not move a
     single bit of any confidence.
     """
-    from deep_pe_ros.model.evaluator import DeepPEEvaluator
+    from deep_pe_ros.model.evaluator import DeepPEEvaluator, auto_workers
 
     arch = Arch(d=32, heads=4, k=16, coarse_points=64, fine_points=512)
     path = W.save_weights(tmp_path / "deep_pe_test.pt", make_net(arch))
@@ -450,6 +450,14 @@ def test_threaded_scoring_gives_exactly_the_serial_scores(pair_ctx, tmp_path):
     np.testing.assert_array_equal(got[1], got[3])
     with pytest.raises(ValueError, match="deep_pe_workers"):
         pair_ctx.config.replace(deep_pe_workers=-1)
+    old = torch.get_num_threads()
+    try:        # a process given one CPU (Ray actor, OMP_NUM_THREADS=1) stays on one thread
+        torch.set_num_threads(1)
+        assert auto_workers() == 1
+        torch.set_num_threads(2)
+        assert auto_workers() == 2
+    finally:
+        torch.set_num_threads(old)
 
 
 @pytest.mark.skipif(not torch.cuda.is_available(), reason="no CUDA device")

@@ -10,7 +10,6 @@ from __future__ import annotations
 import contextlib
 import functools
 import itertools
-import os
 import threading
 import time
 from concurrent.futures import ThreadPoolExecutor
@@ -48,8 +47,12 @@ def _threads(n: int, device: torch.device):
 
 
 def auto_workers() -> int:
-    """CPU threads for Deep-PE when ``deep_pe_workers`` is 0: two where there are two cores."""
-    return max(1, min(2, os.cpu_count() or 1))
+    """CPU threads for Deep-PE when ``deep_pe_workers`` is 0: two where torch may use two cores.
+
+    Torch's thread count, not the machine's cores, so that a process given one CPU (a Ray actor,
+    ``OMP_NUM_THREADS=1``, ``torch.set_num_threads(1)``) stays on one.
+    """
+    return max(1, min(2, torch.get_num_threads()))
 
 
 class DeepPEEvaluator(Evaluator):

@@ -60,7 +60,7 @@ PARAMS: Tuple[Param, ...] = (
           field="calibration"),
     Param("device", str, "Torch device for learned evaluators.", field="device", choices=DEVICES),
     Param("deep_pe_workers", int, "Deep-PE on the CPU: threads that score disjoint slices of the candidates "
-          "at once, each on one torch thread (the same scores as serial); 0 = auto (min(2, CPU count)), "
+          "at once, each on one torch thread (the same scores as serial); 0 = auto (min(2, torch's CPU threads)), "
           "1 = serial.", field="deep_pe_workers", range=(0, 64)),
     # Free-space (visibility) reasoning: the sensor sits at the cloud frame's origin (REP 103/105
     # sensor frames) unless sensor_pose says where it is mounted in that frame.
