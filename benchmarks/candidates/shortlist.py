@@ -83,6 +83,8 @@ def main(argv=None) -> int:
     ap.add_argument("--max-keypoints", type=int, help="keypoint cap per cloud (default: the preset's; 0 = all)")
     ap.add_argument("--selection", default="uniform", choices=matching.SELECTIONS,
                     help="which correspondences are kept above N (see matching.match)")
+    ap.add_argument("--seeds", type=int, help="SC2-PCR seeds per pair, fixed at every N (default: the preset's "
+                    "seed ratio, 0.2 N)")
     args = ap.parse_args(argv)
     warnings.simplefilter("ignore")
     budgets = [int(x) for x in args.n.split(",")]
@@ -107,6 +109,8 @@ def main(argv=None) -> int:
             b = overlap_bin(p["overlap"])
             for n in budgets:
                 cfg = base.replace(max_correspondences=n)
+                if args.seeds:
+                    cfg = cfg.replace(seed_ratio=min(1.0, args.seeds / n))
                 t0 = time.perf_counter()
                 corr = matching.match(fs, ft, n, seed=cfg.seed, selection=args.selection)
                 t1 = time.perf_counter()
@@ -125,6 +129,8 @@ def main(argv=None) -> int:
         for (b, n), v in sorted(rows.items()):
             a = np.asarray(v)
             variant = f"{n} {args.selection} r{base.fpfh_radius_factor:g} kp{base.max_keypoints or 'all'}"
+            if args.seeds:
+                variant += f" S{args.seeds}"
             print(f"| {Path(d).parent.name}/{Path(d).name} | {b} | {len(a)} | {variant} | {100 * a[:, 0].mean():.1f} | "
                   + " | ".join(f"{100 * a[:, 1 + i].mean():.1f}" for i in range(len(SCORES)))
                   + f" | {np.median(a[:, -2]):.0f} | {np.median(a[:, -1]):.0f} |")
