@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import math
+import pickle
 import warnings
 from pathlib import Path
 
@@ -448,6 +449,17 @@ def test_threaded_scoring_gives_exactly_the_serial_scores(pair_ctx, tmp_path):
         assert ev.last_workers == 1                     # one chunk: nothing to split
     np.testing.assert_array_equal(got[1], got[2])
     np.testing.assert_array_equal(got[1], got[3])
+    # The pool is per process: a copy (pickle) or a forked child builds its own on first use.
+    pool = ev._pool
+    assert pool is not None
+    ev._pool_pid = -1                       # as a forked child sees its parent's evaluator
+    np.testing.assert_array_equal(ev.score(cands, ctx).confidence, got[1])
+    assert ev._pool is not None and ev._pool is not pool
+    twin = pickle.loads(pickle.dumps(ev))
+    assert twin._pool is None
+    ctx.cache.clear()
+    np.testing.assert_array_equal(twin.score(cands, ctx).confidence, got[1])
+    assert twin.last_workers == 3
     with pytest.raises(ValueError, match="deep_pe_workers"):
         pair_ctx.config.replace(deep_pe_workers=-1)
     old = torch.get_num_threads()

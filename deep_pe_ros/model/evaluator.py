@@ -10,6 +10,7 @@ from __future__ import annotations
 import contextlib
 import functools
 import itertools
+import os
 import threading
 import time
 from concurrent.futures import ThreadPoolExecutor
@@ -76,10 +77,25 @@ class DeepPEEvaluator(Evaluator):
         self.head = resolve_head(getattr(config, "calibration", "auto"), self.path, config.preset)
         self.chunk = int(chunk)
         self._token = next(_TOKENS)     # cache key of this model's per-pair encodings
+        self._no_pool()
+        self.last_workers = 1           # threads the last score() used (diagnostics, tests)
+
+    def _no_pool(self) -> None:
         self._pool: ThreadPoolExecutor | None = None
         self._pool_size = 0
+        self._pool_pid = os.getpid()
         self._pool_lock = threading.Lock()
-        self.last_workers = 1           # threads the last score() used (diagnostics, tests)
+
+    def __getstate__(self):
+        """Picklable (copies, process pools): the thread pool and its lock are rebuilt on first use."""
+        state = self.__dict__.copy()
+        for k in ("_pool", "_pool_size", "_pool_pid", "_pool_lock"):
+            state.pop(k, None)
+        return state
+
+    def __setstate__(self, state):
+        self.__dict__.update(state)
+        self._no_pool()
 
     def workers(self, config=None) -> int:
         """Threads that share the CPU work of one pair (1 on CUDA: one stream does it all)."""
@@ -104,6 +120,8 @@ class DeepPEEvaluator(Evaluator):
             with torch.no_grad(), _threads(self.threads, self.device):
                 return f()
 
+        if self._pool_pid != os.getpid():     # a forked child: the parent's pool threads are not here
+            self._no_pool()
         with self._pool_lock:
             if self._pool_size < workers - 1:
                 if self._pool is not None:
