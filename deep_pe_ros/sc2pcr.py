@@ -38,6 +38,10 @@ def _power_iteration(M, n_pow: int):
     return x[..., 0]
 
 
+# Below this N every key (at most N·(N+1) + N) fits in int32.
+KEY32_MAX_N = 46339
+
+
 def _topk_key(sc2, cols, seed_cols, n: int, comp):
     """int64 ranking key: the seed itself first, then compatible j by SC² count and lower index, then
     (only to fill a set of fewer than k1) incompatible j by lower index.
@@ -46,8 +50,9 @@ def _topk_key(sc2, cols, seed_cols, n: int, comp):
     """
     import torch
 
-    key = torch.where(comp, sc2.long() * (n + 1) + (n - cols), -1 - cols)
-    return torch.where(cols == seed_cols[:, None], torch.full_like(key, torch.iinfo(torch.int64).max), key)
+    dt = torch.int32 if n < KEY32_MAX_N else torch.int64     # same order, half the bytes to rank
+    key = torch.where(comp, sc2.to(dt) * (n + 1) + (n - cols.to(dt)), -1 - cols.to(dt))
+    return torch.where(cols == seed_cols[:, None], torch.full_like(key, torch.iinfo(dt).max), key)
 
 
 def _count_product(A, B):
@@ -68,6 +73,20 @@ def _count_product(A, B):
         return torch._int_mm(Ap, Bp)[:m, :n]
     except (RuntimeError, AttributeError):
         return (A.float() @ B.float()).round_().int()
+
+
+def _seed_scores(C, DP, d_thr: float, nms_radius: float, n_pow: int):
+    """Seed scores x (leading eigenvector of the first-order soft compatibility, diagonal kept = 1) and,
+    for NMS in source space, the largest x within ``nms_radius`` of each correspondence.
+
+    Overwrites DP (its N×N buffer becomes the NMS mask; no other N×N float is allocated for it), and
+    squares C by a product rather than ``pow``: both exactly the values of the plain expressions.
+    """
+    M = (C * C).mul_(-1.0 / (d_thr * d_thr)).add_(1.0).clamp_(min=0.0)
+    x = _power_iteration(M, n_pow)
+    del M
+    neigh_max = DP.lt_(nms_radius).mul_(x[None, :]).amax(dim=1)     # x ≥ 0: x·[d < r] = where(d < r, x, 0)
+    return x, neigh_max
 
 
 def _consensus_sets(C, sd, d_thr: float, k1: int, chunk: int = 256):
@@ -110,12 +129,7 @@ def generate(P: np.ndarray, Q: np.ndarray, d_thr: float, nms_radius: float, seed
         Qt = torch.as_tensor(np.asarray(Q, dtype=np.float32), device=dev)
         DP = _pdist(Pt)
         C = _pdist(Qt).sub_(DP).abs_()               # |D_P − D_Q|: length consistency, pose-free
-        # Seed scores: leading eigenvector of the first-order soft compatibility (diagonal kept = 1).
-        M = torch.square(C).mul_(-1.0 / (d_thr * d_thr)).add_(1.0).clamp_(min=0.0)
-        x = _power_iteration(M, n_pow)
-        del M
-        # NMS in source space: a seed is a local maximum of x within nms_radius.
-        neigh_max = torch.where(DP < nms_radius, x[None, :], torch.zeros((), device=dev)).amax(dim=1)
+        x, neigh_max = _seed_scores(C, DP, d_thr, nms_radius, n_pow)    # consumes DP
         del DP
         masked = x * (x >= neigh_max)
         xs, ms = x.cpu().numpy(), masked.cpu().numpy()

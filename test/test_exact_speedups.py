@@ -99,3 +99,50 @@ def test_matching_and_sc2pcr_on_cuda_match_the_cpu():
     a = sc2pcr.generate(P, Q, 0.1, 0.1, device="cpu")
     b = sc2pcr.generate(P, Q, 0.1, 0.1, device="cuda")
     np.testing.assert_allclose(b.T, a.T, atol=1e-3)
+
+
+def _inlier_set(n, seed, ratio=0.3):
+    """Correspondences with a share of inliers under a random pose: SC2-PCR's real input shape."""
+    from deep_pe_ros.geometry import random_rotation
+
+    rng = np.random.default_rng(seed)
+    P = rng.uniform(-2, 2, (n, 3)).astype(np.float32)
+    R = random_rotation(rng)
+    Q = (P @ R.T + rng.uniform(-1, 1, 3)).astype(np.float32)
+    out = rng.random(n) > ratio
+    Q[out] = rng.uniform(-2, 2, (int(out.sum()), 3))
+    return P, Q
+
+
+@pytest.mark.parametrize("n,seed", [(600, 0), (1200, 1)])
+def test_seed_scores_equal_the_plain_expressions(n, seed):
+    import torch
+
+    P, Q = _inlier_set(n, seed)
+    DP = sc2pcr._pdist(torch.as_tensor(P))
+    C = sc2pcr._pdist(torch.as_tensor(Q)).sub_(DP).abs_()
+    d_thr, r = 0.1, 0.15
+    M = torch.square(C).mul_(-1.0 / (d_thr * d_thr)).add_(1.0).clamp_(min=0.0)
+    x_ref = sc2pcr._power_iteration(M, 10)
+    nms_ref = torch.where(DP < r, x_ref[None, :], torch.zeros(())).amax(dim=1)
+    x, nms = sc2pcr._seed_scores(C, DP.clone(), d_thr, r, 10)
+    assert torch.equal(x, x_ref) and torch.equal(nms, nms_ref)
+
+
+@pytest.mark.parametrize("n", [50, 700])
+def test_int32_consensus_keys_rank_like_int64(n):
+    import torch
+
+    rng = np.random.default_rng(n)
+    s = 40
+    sc2 = torch.as_tensor(rng.integers(0, n, (s, n)), dtype=torch.int32)
+    comp = torch.as_tensor(rng.random((s, n)) < 0.4)
+    seeds = torch.as_tensor(rng.choice(n, s, replace=False))
+    cols = torch.arange(n)[None, :].expand(s, n)
+    key = sc2pcr._topk_key(sc2, cols, seeds, n, comp)
+    assert key.dtype == torch.int32
+    ref = torch.where(comp, sc2.long() * (n + 1) + (n - cols), -1 - cols)
+    ref = torch.where(cols == seeds[:, None], torch.full_like(ref, torch.iinfo(torch.int64).max), ref)
+    # keys are distinct within a row, so the top-k sets and their order are fully determined
+    assert torch.equal(torch.topk(key, 30, dim=1, sorted=True).indices, torch.topk(ref, 30, dim=1, sorted=True).indices)
+    assert sc2pcr._topk_key(sc2, cols, seeds, sc2pcr.KEY32_MAX_N, comp).dtype == torch.int64
