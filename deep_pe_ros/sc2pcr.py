@@ -43,8 +43,9 @@ KEY32_MAX_N = 46339
 
 
 def _topk_key(sc2, cols, seed_cols, n: int, comp):
-    """int64 ranking key: the seed itself first, then compatible j by SC² count and lower index, then
-    (only to fill a set of fewer than k1) incompatible j by lower index.
+    """Integer ranking key (int32 below KEY32_MAX_N, else int64): the seed itself first, then
+    compatible j by SC² count and lower index, then (only to fill a set of fewer than k1) incompatible
+    j by lower index.
 
     An exact integer key makes the k1 sets independent of torch's unstable top-k tie order.
     """
