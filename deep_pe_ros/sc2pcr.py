@@ -52,7 +52,8 @@ def _topk_key(sc2, cols, seed_cols, n: int, comp):
     import torch
 
     dt = torch.int32 if n < KEY32_MAX_N else torch.int64     # same order, half the bytes to rank
-    key = torch.where(comp, sc2.to(dt) * (n + 1) + (n - cols.to(dt)), -1 - cols.to(dt))
+    c = cols.to(dt)
+    key = torch.where(comp, sc2.to(dt) * (n + 1) + (n - c), -1 - c)
     return torch.where(cols == seed_cols[:, None], torch.full_like(key, torch.iinfo(dt).max), key)
 
 

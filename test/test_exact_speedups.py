@@ -4,6 +4,7 @@ second-order product of SC2-PCR, and Open3D FPFH for the kept coarse rows only.
 
 import numpy as np
 import pytest
+from test_sc2pcr import _problem
 
 from deep_pe_ros import matching, sc2pcr
 from deep_pe_ros.model.extractor import _fpfh
@@ -101,24 +102,11 @@ def test_matching_and_sc2pcr_on_cuda_match_the_cpu():
     np.testing.assert_allclose(b.T, a.T, atol=1e-3)
 
 
-def _inlier_set(n, seed, ratio=0.3):
-    """Correspondences with a share of inliers under a random pose: SC2-PCR's real input shape."""
-    from deep_pe_ros.geometry import random_rotation
-
-    rng = np.random.default_rng(seed)
-    P = rng.uniform(-2, 2, (n, 3)).astype(np.float32)
-    R = random_rotation(rng)
-    Q = (P @ R.T + rng.uniform(-1, 1, 3)).astype(np.float32)
-    out = rng.random(n) > ratio
-    Q[out] = rng.uniform(-2, 2, (int(out.sum()), 3))
-    return P, Q
-
-
 @pytest.mark.parametrize("n,seed", [(600, 0), (1200, 1)])
 def test_seed_scores_equal_the_plain_expressions(n, seed):
     import torch
 
-    P, Q = _inlier_set(n, seed)
+    P, Q = _problem(n, 0.7, seed)[:2]           # 30 % inliers under a random pose
     DP = sc2pcr._pdist(torch.as_tensor(P))
     C = sc2pcr._pdist(torch.as_tensor(Q)).sub_(DP).abs_()
     d_thr, r = 0.1, 0.15

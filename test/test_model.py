@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 import math
 import pickle
 import warnings
@@ -440,9 +441,8 @@ def test_threaded_scoring_gives_exactly_the_serial_scores(pair_ctx, tmp_path):
     got = {}
     for workers in (1, 2, 3):
         cfg = pair_ctx.config.replace(weights=str(path), device="cpu", deep_pe_workers=workers)
-        ev = DeepPEEvaluator(cfg, chunk=20)         # 75 poses: four chunks of 18-19
-        pair_ctx.cache.clear()
-        ctx = type(pair_ctx)(source=pair_ctx.source, target=pair_ctx.target, corr=pair_ctx.corr, config=cfg)
+        ev = DeepPEEvaluator(cfg, chunk=20)         # 75 poses: chunks of 20, 20, 20, 15
+        ctx = dataclasses.replace(pair_ctx, config=cfg, cache={})
         got[workers] = ev.score(cands, ctx).confidence
         assert ev.last_workers == workers
         assert ev.score(cands.subset(np.arange(20)), ctx).confidence.shape == (20,)

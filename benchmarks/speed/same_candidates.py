@@ -1,9 +1,9 @@
 """Does a speed change alter any candidate? SC2-PCR candidates of this checkout against a git revision.
 
 For the real 3DMatch pair, every ``--every``-th pair of the real dev set and the first ``--generated``
-pairs of each generated folder, at each budget N, both trees compute FPFH, matches and SC2-PCR
-candidates the way the pipeline does; the script prints how many (R, t, seeds) arrays differ and exits
-1 if any does. The revision runs from a temporary ``git worktree`` in a subprocess, so the two trees
+pairs of each generated folder, at each budget N, both trees compute the candidates with the
+pipeline's own ``prepare`` (FPFH, matches, SC2-PCR); the script prints how many (R, t, seeds) arrays
+differ and exits 1 if any does. The revision runs from a temporary ``git worktree`` in a subprocess, so the two trees
 never share imported code. It fits nothing and is not timed in CI.
 
     .venv/bin/python benchmarks/speed/same_candidates.py --rev HEAD~1 [--n 2500,5000] [DIR ...]
@@ -27,10 +27,9 @@ REAL = REPO.parent / "shared/data/real"
 
 def candidates(files: list, budgets: list, out: str) -> None:
     """Write every pair's candidates at every budget to ``out`` (.npz), with this tree's code."""
-    from deep_pe_ros import features as feat
-    from deep_pe_ros import matching, sc2pcr
     from deep_pe_ros.config import preset
     from deep_pe_ros.data import load_pair
+    from deep_pe_ros.pipeline import prepare
 
     arrays = {}
     for f in files:
@@ -38,10 +37,7 @@ def candidates(files: list, budgets: list, out: str) -> None:
         kind = p["kind"] or "indoor"
         voxel = float(p["voxel"]) if np.isfinite(p.get("voxel", np.nan)) else None
         for n in budgets:
-            cfg = preset(kind, voxel_size=voxel, max_correspondences=n)
-            fs, ft = feat.from_config(p["src"], cfg), feat.from_config(p["tgt"], cfg)
-            c = matching.match(fs, ft, n, cfg.mutual, 0, cfg.seed)
-            cand = sc2pcr.generate(c.P, c.Q, cfg.d_thr, cfg.nms_radius, cfg.seed_ratio, cfg.k1, cfg.k2, cfg.n_pow)
+            cand = prepare(p["src"], p["tgt"], preset(kind, voxel_size=voxel, max_correspondences=n)).candidates
             key = f"{Path(f).name}@{n}"
             arrays[key + ":R"], arrays[key + ":t"], arrays[key + ":seeds"] = cand.R, cand.t, cand.seeds
     np.savez(out, **arrays)
@@ -77,9 +73,9 @@ def main(argv=None) -> int:
             lst.write_text("\n".join(files))
             old, new = Path(tmp) / "old.npz", Path(tmp) / "new.npz"
             env = {**os.environ, "PYTHONPATH": str(tree)}
-            subprocess.run([sys.executable, str(tree / "benchmarks/speed/same_candidates.py")
-                            if (tree / "benchmarks/speed/same_candidates.py").is_file() else __file__,
-                            "--n", args.n, "--_child", str(lst), str(old)], check=True, env=env, cwd=tree)
+            # this script, but importing deep_pe_ros from the revision's tree
+            subprocess.run([sys.executable, __file__, "--n", args.n, "--_child", str(lst), str(old)],
+                           check=True, env=env, cwd=tree)
             candidates(files, budgets, str(new))
             a, b = np.load(old), np.load(new)
             differ = [k for k in a.files if k not in b.files or not np.array_equal(a[k], b[k])]

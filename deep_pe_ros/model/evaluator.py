@@ -101,25 +101,24 @@ class DeepPEEvaluator(Evaluator):
         """Threads that share the CPU work of one pair (1 on CUDA: one stream does it all)."""
         if self.device.type != "cpu":
             return 1
-        n = int(getattr(config or self.config, "deep_pe_workers", 0) or 0)
+        n = (config or self.config).deep_pe_workers
         return n if n > 0 else auto_workers()
 
     def _run(self, thunks: list, workers: int) -> list:
-        """Results of ``thunks`` in order; with workers > 1 the first runs here and the others on pool
-        threads, each without gradients on ``self.threads`` intra-op threads.
+        """Results of ``thunks`` in order, each without gradients on ``self.threads`` intra-op threads;
+        with workers > 1 the first runs here and the others on pool threads.
 
         Disjoint slices of independent work: every result is exactly the serial one. Python threads
         with one torch thread each, not more torch threads: Deep-PE's ops are small, and intra-op
         threads spend more on hand-offs than they save (see ``_threads``); these threads never wait
         on each other until the results are joined.
         """
-        if workers <= 1 or len(thunks) <= 1:
-            return [f() for f in thunks]
-
         def call(f):
             with torch.no_grad(), _threads(self.threads, self.device):
                 return f()
 
+        if workers <= 1 or len(thunks) <= 1:
+            return [call(f) for f in thunks]
         if self._pool_pid != os.getpid():     # a forked child: the parent's pool threads are not here
             self._no_pool()
         with self._pool_lock:
@@ -151,8 +150,7 @@ class DeepPEEvaluator(Evaluator):
                                    for a, b in zip(cuts[g0:g1], cuts[g0 + 1:g1 + 1])])
 
         thunks = [functools.partial(slices, g0, g1) for g0, g1 in zip(groups[:-1], groups[1:])]
-        with _threads(self.threads, self.device):
-            conf = np.concatenate(self._run(thunks, workers)).astype(np.float64)
+        conf = np.concatenate(self._run(thunks, workers)).astype(np.float64)
         self.last_workers = workers
         return conf
 
