@@ -49,6 +49,9 @@ class Config:
     k2: int = 20
     n_pow: int = 10
     refine_iters: int = 20
+    # --- final ICP (point-to-plane on the keypoints; distance in voxels; 0 iterations = off) ----------
+    icp_iters: int = 20
+    icp_factor: float = 1.0
     # --- evaluation -----------------------------------------------------------------------------
     evaluator: str = "deep_pe"
     delta: float = 0.4
@@ -97,6 +100,7 @@ class Config:
     inlier_threshold_m: float = 0.0
     nms_radius_m: float = 0.0
     refine_threshold_m: float = 0.0
+    icp_distance_m: float = 0.0
     t_m: float = 0.0
     extra: dict = field(default_factory=dict)
 
@@ -127,6 +131,10 @@ class Config:
     @property
     def refine_threshold(self) -> float:
         return self._m(self.refine_threshold_m, self.refine_factor)
+
+    @property
+    def icp_distance(self) -> float:
+        return self._m(self.icp_distance_m, self.icp_factor)
 
     @property
     def t(self) -> float:
@@ -203,9 +211,10 @@ class Config:
         need(0.0 < self.seed_ratio <= 1.0, "seed_ratio", "must be in (0, 1]")
         need(self.k1 >= 3 and self.k2 >= 3 and self.k2 <= self.k1, "k1/k2", "need 3 <= k2 <= k1")
         need(self.n_pow >= 1, "n_pow", "must be >= 1")
+        need(0 <= self.icp_iters <= 1000, "icp_iters", "must be in [0, 1000] (0 = no final ICP)")
         need(self.max_keypoints >= 0, "max_keypoints", "must be >= 0 (0 = all)")
         for name in ("normal_radius_factor", "fpfh_radius_factor", "d_thr_factor",
-                     "nms_radius_factor", "inlier_factor", "refine_factor", "t_factor"):
+                     "nms_radius_factor", "inlier_factor", "refine_factor", "icp_factor", "t_factor"):
             need(getattr(self, name) > 0, name, "must be > 0")
         need(len(tuple(self.viewpoint)) == 3, "viewpoint", "must have three numbers")
         need(self.sensor_model in SENSOR_MODELS, "sensor_model", f"must be one of {', '.join(SENSOR_MODELS)}")

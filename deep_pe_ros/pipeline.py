@@ -16,7 +16,7 @@ from typing import Dict, Optional, Union
 import numpy as np
 
 from . import features as feat
-from . import matching, sc2pcr
+from . import icp, matching, sc2pcr
 from .clouds import clean
 from .config import Config, evaluator_identity, preset
 from .evaluators import Evaluator, PairContext, correspondence_count, get_evaluator
@@ -140,6 +140,9 @@ def select(prep: Prepared, evaluator: Evaluator, config: Optional[Config] = None
         after = [evaluator.chosen_confidence(float(scores.confidence[j]), v) for j, v in zip(top, vs)]
     k = int(np.argmax(after)) if after is not None and len(top) > 1 else 0   # first maximum: ties keep the order
     pick, T, violation = top[k], poses[k], vs[k]
+    t0 = time.perf_counter()
+    T = icp.refine(T, ctx.source, ctx.target, cfg.icp_distance, cfg.icp_iters)
+    timings["refine"] += _ms(t0)
     best = int(sl[pick])
     r = np.linalg.norm(ctx.corr.P.astype(np.float64) @ T[:3, :3].T + T[:3, 3] - ctx.corr.Q, axis=1)
     inliers = int((r < cfg.inlier_threshold).sum())

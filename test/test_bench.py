@@ -217,11 +217,13 @@ def test_object_success_uses_the_pair_voxel(monkeypatch, voxel, chosen_ok):
     """1 cm off passes at a 2 mm voxel (1.2 cm), 1.5 cm fails; at 3 mm (1.8 cm) both pass."""
     T_1cm, T_15mm = make_T(np.eye(3), np.array([0.010, 0, 0])), make_T(np.eye(3), np.array([0.015, 0, 0]))
     cands = Candidates.from_transforms(np.stack([T_15mm, T_1cm]))
-    prep = SimpleNamespace(ctx=SimpleNamespace(corr=_Corr()), candidates=cands, cc=np.array([5.0, 4.0]),
+    prep = SimpleNamespace(ctx=SimpleNamespace(corr=_Corr(), source=None, target=None), candidates=cands,
+                           cc=np.array([5.0, 4.0]),
                            timings_ms={"features": 1.0, "matching": 1.0, "sc2pcr": 1.0}, num_hypotheses=0)
     monkeypatch.setattr(runner_mod, "prepare", lambda *a, **k: prep)
     monkeypatch.setattr("deep_pe_ros.visibility.from_config", lambda *a: None)
     monkeypatch.setattr(runner_mod, "refine", lambda T, *a: T)
+    monkeypatch.setattr(runner_mod.icp, "refine", lambda T, *a: T)
     ev = SimpleNamespace(score=lambda c, ctx: SimpleNamespace(score=np.array([1.0, 0.0])))   # prefers 1.5 cm
     monkeypatch.setattr(runner_mod, "get_evaluator", lambda name, cfg: ev)
     res = SimpleNamespace(transform=T_15mm, confidence=0.9, failed=True, best=0, shortlist=np.array([0, 1]),

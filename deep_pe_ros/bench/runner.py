@@ -18,7 +18,7 @@ from typing import Dict, List, Optional
 
 import numpy as np
 
-from .. import parallel
+from .. import icp, parallel
 from ..config import EVALUATORS, preset
 from ..evaluators import EvaluatorUnavailable, get_evaluator
 from ..metrics import inlier_ratio, is_success, pose_errors
@@ -176,6 +176,7 @@ def _pair_record(pair: dict, set_name: str, opts: BenchOptions, evs: _Evaluators
                 sl = shortlist(prep.cc, cfg.replace(delta=d))
                 pick = sl[np.lexsort((np.arange(len(sl)), -all_scores[sl]))[0]]
                 T = refine(cands.T[pick], corr.P, corr.Q, cfg.refine_threshold, cfg.refine_iters)
+                T = icp.refine(T, prep.ctx.source, prep.ctx.target, cfg.icp_distance, cfg.icp_iters)
                 by_delta[str(d)] = bool(success(T))
             m["success_by_delta"] = by_delta
         rec["methods"][row] = m
@@ -185,6 +186,10 @@ def _pair_record(pair: dict, set_name: str, opts: BenchOptions, evs: _Evaluators
             continue
         T, ms, err = timed_run(peer, pair["src"], pair["tgt"], prep.ctx.source, prep.ctx.target, cfg.voxel_size,
                                cfg.inlier_threshold)
+        if err is None and np.isfinite(T).all():   # the same final ICP as the pipeline's, charged to the peer
+            t0 = time.perf_counter()
+            T = icp.refine(T, prep.ctx.source, prep.ctx.target, cfg.icp_distance, cfg.icp_iters)
+            ms += (time.perf_counter() - t0) * 1e3
         rre, rte = pose_errors(T, T_gt)
         rec["methods"][name] = {"success": bool(success(T)) and err is None, "rre_deg": float(rre),
                                 "rte_m": float(rte), "confidence": None, "failed": err is not None,

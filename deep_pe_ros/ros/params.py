@@ -52,6 +52,10 @@ PARAMS: Tuple[Param, ...] = (
           field="lambda_", range=(0.0, 1.0), preset_derived=True),
     Param("max_correspondences", int, "Cap on putative feature correspondences fed to SC2-PCR.",
           field="max_correspondences", range=(3, 1_000_000), preset_derived=True),
+    Param("icp_iters", int, "Final point-to-plane ICP of the chosen pose on the keypoint clouds: at most this "
+          "many iterations (0 = off).", field="icp_iters", range=(0, 1000)),
+    Param("icp_distance", float, "Final ICP correspondence distance (m); 0 = auto (icp_factor x voxel_size, "
+          "one voxel).", field="icp_distance_m", range=(0.0, 100.0)),
     Param("evaluator", str, "Pose evaluator that picks the winning candidate.", field="evaluator",
           choices=EVALUATORS),
     Param("weights", str, "Deep-PE weights file; empty = the shipped default.", field="weights"),

@@ -1,0 +1,43 @@
+"""Point-to-plane ICP on the keypoint clouds: the last step of a registration.
+
+The correspondence refinement (``sc2pcr.refine``) can only use the putative FPFH matches, and at low
+overlap those are a few dozen inliers among thousands of outliers, so the chosen pose is often several
+voxels off (and sometimes just outside the success bounds). ICP against the target's surface uses every
+keypoint in the overlap. Its correspondence distance is one voxel, so it only tightens a pose that is
+already close and cannot jump to another basin; ``benchmarks/real_dev/final_icp.py`` measured the choice
+of estimator and distance on the real dev set.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from .structures import Features
+
+
+def _cloud(F: Features):
+    import open3d as o3d
+
+    pc = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(F.xyz.astype(np.float64)))
+    pc.normals = o3d.utility.Vector3dVector(F.normals.astype(np.float64))
+    return pc
+
+
+def refine(T0: np.ndarray, source: Features, target: Features, distance: float, iters: int) -> np.ndarray:
+    """``T0`` refined by point-to-plane ICP of the source keypoints on the target's (``iters`` 0: ``T0``).
+
+    A pose ICP cannot work on (fewer than three keypoints within ``distance``) comes back unchanged.
+    """
+    T0 = np.asarray(T0, dtype=np.float64)
+    if iters <= 0 or len(source) == 0 or len(target) == 0:
+        return T0
+    import open3d as o3d
+
+    reg = o3d.pipelines.registration
+    result = reg.registration_icp(_cloud(source), _cloud(target), float(distance), T0,
+                                  reg.TransformationEstimationPointToPlane(),
+                                  reg.ICPConvergenceCriteria(max_iteration=int(iters)))
+    T = np.asarray(result.transformation, dtype=np.float64)
+    if not np.isfinite(T).all() or len(result.correspondence_set) < 3:
+        return T0
+    return T
