@@ -65,7 +65,8 @@ def test_the_pipeline_ends_with_icp_and_icp_iters_0_turns_it_off(real_pair):
     without = select(prep, ev, cfg.replace(icp_iters=0))
     assert with_icp.best == without.best                   # the same candidate is chosen ...
     expected = icp.refine(without.transform, prep.ctx.source, prep.ctx.target, cfg.icp_distance, cfg.icp_iters)
-    np.testing.assert_allclose(with_icp.transform, expected, atol=1e-12)   # ... and ICP is its last step
+    # ... and ICP is its last step (Open3D sums its ICP terms on several threads: equal to ~1e-14, not bit for bit)
+    np.testing.assert_allclose(with_icp.transform, expected, atol=1e-9)
     assert not np.allclose(with_icp.transform, without.transform)
     for res in (with_icp, without):
         rre, rte = pose_errors(res.transform, real_pair["T"])

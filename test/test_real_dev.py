@@ -26,6 +26,7 @@ DEV = Path(os.environ.get("DEEP_PE_REAL_DEV", Path(__file__).resolve().parents[2
 CORRECT_LOW_OVERLAP = "dragon_stand_264_336"     # overlap 0.20: correct and not flagged
 FAILURE_SCENE = "dragon_stand_000_096"           # overlap 0.18, no correct candidate: must be flagged
 LIDAR = "kitti_00_000000_000015"                 # KITTI 00, scans 0 and 15: correct, not flagged
+ICP_FIXED = "dragon_stand_072_168"               # overlap 0.18: correct only after the final ICP
 
 
 def _register(name: str):
@@ -59,3 +60,14 @@ def test_real_failure_scene_is_flagged(one_torch_thread):
     raw = Pipeline(cfg.replace(calibration="none"), warmup=False).register(p["src"], p["tgt"])
     assert not raw.failed and raw.confidence > cfg.lambda_ and not is_success(raw.transform, p["T"], p["kind"],
                                                                               voxel=cfg.voxel_size)
+
+
+def test_final_icp_brings_a_real_low_overlap_pose_within_bounds(one_torch_thread):
+    """dragon_stand_072_168 (overlap 0.18): the chosen candidate, refined on its correspondences only, is
+    4.7° / 12.1 mm off (the bound is 1.2 cm); the final ICP brings it to about 2° / 3 mm.
+    """
+    p, cfg, res = _register(ICP_FIXED)
+    assert bool(is_success(res.transform, p["T"], p["kind"], voxel=cfg.voxel_size))
+    off = Pipeline(cfg.replace(icp_iters=0), warmup=False).register(p["src"], p["tgt"])
+    assert off.best == res.best                      # the same candidate; only the last step differs
+    assert not bool(is_success(off.transform, p["T"], p["kind"], voxel=cfg.voxel_size))

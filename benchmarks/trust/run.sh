@@ -127,3 +127,24 @@ $F --weights runs/object_ft3.pt --select-from $OBJ_HEAD \
 K=".venv/bin/python benchmarks/trust/check.py"
 $K --head $OBJ_HEAD $R3/real_dev; $K --head runs/head3.object.trust.json $R3/real_dev; $K $R3/real_dev
 $K $C3/real_dev; for h in $OBJ_HEAD runs/ft3_own.object.trust.json runs/ft3_from.object.trust.json; do $K --head $h $C3/real_dev; done
+# --- 2026-12-20: the final point-to-plane ICP (icp_iters 20, one voxel). Which variant, chosen on the dev set
+#     (the val indoor_lo rows beside it are generated); two ideas built on it, measured and not taken -------
+$G --kind indoor --split val --pairs 40 --seed 0 --bin lo --out datasets/val/indoor_lo
+.venv/bin/python benchmarks/real_dev/final_icp.py ../shared/data/real/dev ../shared/data/real/3dmatch_demo.npz \
+    datasets/val/indoor_lo --variants plane:1,plane:2,point:1,point:2
+.venv/bin/python benchmarks/real_dev/icp_rerank.py ../shared/data/real/dev datasets/val/indoor_lo --m 1,2,4,8,16
+.venv/bin/python benchmarks/real_dev/refine_rescore.py ../shared/data/real/dev --m 4,8
+# the free-space stage refitted on what the pipeline answers with the final ICP (same pairs, same command;
+# the heads' first stage unchanged), then the two reports again (the runner-up rows whose files live in
+# runs/ only were left out)
+$G --kind indoor --split val --pairs 40 --seed 10000 --bin hi --out datasets/val/indoor_hi
+$G --kind indoor --split val --pairs 20 --seed 20000 --bin none --out datasets/val/indoor_none
+$V --weights deep_pe_ros/weights/deep_pe_indoor.pt --head deep_pe_ros/weights/deep_pe_indoor.trust.json \
+   --cache runs/vis_rows_icp/indoor.jsonl datasets/val/indoor_lo datasets/val/indoor_hi datasets/val/indoor_none
+$V --weights deep_pe_ros/weights/deep_pe_outdoor.pt --head deep_pe_ros/weights/deep_pe_outdoor.trust.json \
+   --cache runs/vis_rows_icp/outdoor.jsonl datasets/val_outdoor/outdoor datasets/val_outdoor/outdoor_lo \
+   datasets/val_outdoor/outdoor_none
+$D bench --data ../shared/data/real/dev --extra-weights deep_pe_raw=@none --extra-weights "$NOFS" --out benchmarks/real_dev
+$D bench --data datasets/test/indoor_hi datasets/test/indoor_lo datasets/test/outdoor --evaluators cc,mae,mse,fs_tcd,fsv,deep_pe \
+   --extra-weights deep_pe_raw=@none --extra-weights "$NOFS" --peers "" --out benchmarks/trust_generated
+.venv/bin/python benchmarks/real_dev/per_pair.py
