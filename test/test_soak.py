@@ -65,3 +65,16 @@ def test_short_soak(tmp_path):
     assert first is not None and last is not None, ctx
     assert last <= max(TREND_FACTOR * first, first + TREND_SLACK_MS), ctx
     assert "soak: " in proc.stdout and "RSS" in proc.stdout, ctx
+
+
+def test_spawned_node_overrides_beat_the_params_file(tmp_path):
+    """-p NAME:=VALUE must come after --params-file: ROS applies them in order, and a later source wins,
+    so the other way round `--params icp_iters:=0` was silently undone by a params file's 20.
+    """
+    from deep_pe_ros.ros.soak import SpawnedNode
+
+    node = SpawnedNode([sys.executable, "-c", "pass"], ["icp_iters:=0", "lambda=0.3"], "x.yaml",
+                       str(tmp_path / "node.log"))
+    node.proc.wait(timeout=30)
+    a = node.args
+    assert a[a.index("--ros-args") + 1:] == ["--params-file", "x.yaml", "-p", "icp_iters:=0", "-p", "lambda:=0.3"]

@@ -165,10 +165,10 @@ class SpawnedNode:
 
     def __init__(self, cmd: List[str], params: Sequence[str], params_file: Optional[str], log: Optional[str]):
         args = list(cmd) + ["--ros-args"]
+        if params_file:                  # first: the later source wins, and a -p override must beat the file
+            args += ["--params-file", params_file]
         for p in params:
             args += ["-p", p if ":=" in p else p.replace("=", ":=", 1)]
-        if params_file:
-            args += ["--params-file", params_file]
         self.args = args
         if not log:
             fd, log = tempfile.mkstemp(prefix="soak_register_node_", suffix=".log")
