@@ -34,9 +34,17 @@ def refine(T0: np.ndarray, source: Features, target: Features, distance: float, 
     import open3d as o3d
 
     reg = o3d.pipelines.registration
-    result = reg.registration_icp(_cloud(source), _cloud(target), float(distance), T0,
-                                  reg.TransformationEstimationPointToPlane(),
-                                  reg.ICPConvergenceCriteria(max_iteration=int(iters)))
+    # On several threads Open3D sums the ICP normal equations in a varying order, so the same call
+    # returns poses that differ by ~1e-15 from run to run; on one thread it is reproducible bit for bit
+    # (a registration must not depend on scheduling). The limit is process-wide: restore it.
+    threads = o3d.utility.get_max_threads()
+    o3d.utility.set_max_threads(1)
+    try:
+        result = reg.registration_icp(_cloud(source), _cloud(target), float(distance), T0,
+                                      reg.TransformationEstimationPointToPlane(),
+                                      reg.ICPConvergenceCriteria(max_iteration=int(iters)))
+    finally:
+        o3d.utility.set_max_threads(threads)
     T = np.asarray(result.transformation, dtype=np.float64)
     if not np.isfinite(T).all() or len(result.correspondence_set) < 3:
         return T0

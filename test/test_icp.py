@@ -49,6 +49,20 @@ def test_icp_tightens_a_close_pose(keypoints):
     assert rre < 0.25 * rre0 and rte < 0.25 * rte0, (rre0, rte0, rre, rte)
 
 
+def test_icp_is_reproducible_bit_for_bit_and_leaves_the_thread_limit_alone(keypoints):
+    """Open3D's multi-threaded ICP sums in a scheduling-dependent order (poses ~1e-15 apart run to run);
+    a registration must not depend on that, so the ICP runs on one thread and restores the limit.
+    """
+    import open3d as o3d
+
+    cfg, src, tgt, T_gt = keypoints
+    T0 = make_T(rotation_about(np.array([0.0, 1.0, 1.0]), np.radians(2.0)), np.array([0.03, 0.0, -0.02])) @ T_gt
+    before = o3d.utility.get_max_threads()
+    runs = {icp.refine(T0, src, tgt, cfg.icp_distance, cfg.icp_iters).tobytes() for _ in range(8)}
+    assert len(runs) == 1
+    assert o3d.utility.get_max_threads() == before
+
+
 def test_icp_off_or_out_of_reach_returns_the_pose_unchanged(keypoints):
     cfg, src, tgt, T_gt = keypoints
     T0 = make_T(np.eye(3), np.array([0.01, 0.0, 0.0])) @ T_gt
@@ -65,8 +79,7 @@ def test_the_pipeline_ends_with_icp_and_icp_iters_0_turns_it_off(real_pair):
     without = select(prep, ev, cfg.replace(icp_iters=0))
     assert with_icp.best == without.best                   # the same candidate is chosen ...
     expected = icp.refine(without.transform, prep.ctx.source, prep.ctx.target, cfg.icp_distance, cfg.icp_iters)
-    # ... and ICP is its last step (Open3D sums its ICP terms on several threads: equal to ~1e-14, not bit for bit)
-    np.testing.assert_allclose(with_icp.transform, expected, atol=1e-9)
+    np.testing.assert_array_equal(with_icp.transform, expected)          # ... and ICP is its last step
     assert not np.allclose(with_icp.transform, without.transform)
     for res in (with_icp, without):
         rre, rte = pose_errors(res.transform, real_pair["T"])
