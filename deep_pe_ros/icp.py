@@ -15,7 +15,8 @@ import numpy as np
 from .structures import Features
 
 
-def _cloud(F: Features):
+def cloud(F: Features):
+    """Keypoints and their normals as an Open3D cloud (float64)."""
     import open3d as o3d
 
     pc = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(F.xyz.astype(np.float64)))
@@ -40,7 +41,7 @@ def refine(T0: np.ndarray, source: Features, target: Features, distance: float, 
     threads = o3d.utility.get_max_threads()
     o3d.utility.set_max_threads(1)
     try:
-        result = reg.registration_icp(_cloud(source), _cloud(target), float(distance), T0,
+        result = reg.registration_icp(cloud(source), cloud(target), float(distance), T0,
                                       reg.TransformationEstimationPointToPlane(),
                                       reg.ICPConvergenceCriteria(max_iteration=int(iters)))
     finally:
@@ -49,3 +50,10 @@ def refine(T0: np.ndarray, source: Features, target: Features, distance: float, 
     if not np.isfinite(T).all() or len(result.correspondence_set) < 3:
         return T0
     return T
+
+
+def refine_pair(T0: np.ndarray, ctx, cfg) -> np.ndarray:
+    """The pipeline's last step for a chosen pose of the pair ``ctx`` (a PairContext), with ``cfg``'s ICP
+    settings: what ``select``, the benchmark's δ sweep and its peers all end with.
+    """
+    return refine(T0, ctx.source, ctx.target, cfg.icp_distance, cfg.icp_iters)

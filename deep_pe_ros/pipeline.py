@@ -141,7 +141,7 @@ def select(prep: Prepared, evaluator: Evaluator, config: Optional[Config] = None
     k = int(np.argmax(after)) if after is not None and len(top) > 1 else 0   # first maximum: ties keep the order
     pick, T, violation = top[k], poses[k], vs[k]
     t0 = time.perf_counter()
-    T = icp.refine(T, ctx.source, ctx.target, cfg.icp_distance, cfg.icp_iters)
+    T = icp.refine_pair(T, ctx, cfg)
     timings["refine"] += _ms(t0)
     best = int(sl[pick])
     r = np.linalg.norm(ctx.corr.P.astype(np.float64) @ T[:3, :3].T + T[:3, 3] - ctx.corr.Q, axis=1)

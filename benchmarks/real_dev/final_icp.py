@@ -26,20 +26,15 @@ from deep_pe_ros.config import preset
 from deep_pe_ros.data import load_pair
 from deep_pe_ros.data.store import pair_paths
 from deep_pe_ros.evaluators import get_evaluator
+from deep_pe_ros.icp import cloud
 from deep_pe_ros.metrics import is_success, pose_errors
 from deep_pe_ros.pipeline import prepare, select
-
-
-def _pcd(F):
-    p = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(F.xyz.astype(np.float64)))
-    p.normals = o3d.utility.Vector3dVector(F.normals.astype(np.float64))
-    return p
 
 
 def icp(src, tgt, T0, kind: str, dist: float, iters: int) -> np.ndarray:
     reg = o3d.pipelines.registration
     est = reg.TransformationEstimationPointToPlane() if kind == "plane" else reg.TransformationEstimationPointToPoint()
-    return reg.registration_icp(_pcd(src), _pcd(tgt), dist, T0, est,
+    return reg.registration_icp(cloud(src), cloud(tgt), dist, T0, est,
                                 reg.ICPConvergenceCriteria(max_iteration=iters)).transformation
 
 
@@ -52,16 +47,18 @@ def pair_paths_of(data) -> list:
 
 
 def answer_without_icp(path, evs: dict):
-    """The pair, its kind and config, its Prepared and the shipped Deep-PE answer with the final ICP off."""
+    """The pair, its kind and shipped config, its Prepared and the shipped Deep-PE answer with the final
+    ICP off (``icp_iters`` 0).
+    """
     pair = load_pair(path)
     kind = pair["kind"] or "indoor"
     over = {"voxel_size": float(pair["voxel"])} if np.isfinite(pair["voxel"]) else {}
-    cfg = preset(kind, icp_iters=0, **over)
+    cfg = preset(kind, **over)
     ev = evs.get(cfg.preset) or evs.setdefault(cfg.preset, get_evaluator("deep_pe", cfg))
     ev.config = cfg
     sensor = pair.get("sensor") or None
     prep = prepare(Cloud(pair["src"], sensor=sensor), Cloud(pair["tgt"], sensor=sensor), cfg)
-    return pair, kind, cfg, prep, select(prep, ev, cfg)
+    return pair, kind, cfg, prep, select(prep, ev, cfg.replace(icp_iters=0))
 
 
 def main(argv=None) -> int:

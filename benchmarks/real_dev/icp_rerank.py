@@ -24,13 +24,8 @@ from tqdm import tqdm
 
 from deep_pe_ros import sc2pcr
 from deep_pe_ros.bench.report import overlap_bin
+from deep_pe_ros.icp import cloud
 from deep_pe_ros.metrics import is_success
-
-
-def _pcd(xyz, normals):
-    p = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(xyz.astype(np.float64)))
-    p.normals = o3d.utility.Vector3dVector(normals.astype(np.float64))
-    return p
 
 
 def surface_share(src, tgt, tree, T, radius, cos_max):
@@ -74,7 +69,7 @@ def main(argv=None) -> int:
         sl = res.shortlist
         order = np.lexsort((np.arange(len(sl)), -res.confidences))
         src, tgt = prep.ctx.source, prep.ctx.target
-        ps, pt = _pcd(src.xyz, src.normals), _pcd(tgt.xyz, tgt.normals)
+        ps, pt = cloud(src), cloud(tgt)
         tree = cKDTree(tgt.xyz.astype(np.float64))
         est = o3d.pipelines.registration.TransformationEstimationPointToPlane()
         crit = o3d.pipelines.registration.ICPConvergenceCriteria(max_iteration=args.iters)

@@ -34,9 +34,8 @@ def main(argv=None) -> int:
     evs, groups = {}, defaultdict(list)
     for set_name, path in tqdm(pair_paths_of(args.data), desc="pairs"):
         pair, kind, cfg, prep, res = answer_without_icp(path, evs)
-        on = cfg.replace(icp_iters=preset_icp_iters())
         ok = lambda T: bool(is_success(T, pair["T"], kind, voxel=pair["voxel"]))  # noqa: E731
-        final = lambda T: icp.refine(T, prep.ctx.source, prep.ctx.target, on.icp_distance, on.icp_iters)  # noqa
+        final = lambda T: icp.refine_pair(T, prep.ctx, cfg)  # noqa: E731
         row = {"shipped": ok(final(res.transform))}
         if res.confidences is not None and len(res.shortlist):
             order = np.lexsort((np.arange(len(res.shortlist)), -res.confidences))
@@ -47,7 +46,7 @@ def main(argv=None) -> int:
                               for j in order[:m]])
                 prep2 = prepare(Cloud(pair["src"], sensor=sensor), Cloud(pair["tgt"], sensor=sensor), cfg,
                                 hypotheses=H)
-                res2 = select(prep2, evs[cfg.preset], cfg)
+                res2 = select(prep2, evs[cfg.preset], cfg.replace(icp_iters=0))
                 row[f"m{m}"] = ok(final(res2.transform))
         label = "dev object" if kind == "object" else set_name
         groups[(label, kind, overlap_bin(pair["overlap"]))].append(row)
@@ -57,12 +56,6 @@ def main(argv=None) -> int:
         cols = [100.0 * np.mean([r.get(k, r["shipped"]) for r in rows]) for k in ["shipped"] + [f"m{m}" for m in Ms]]
         print(f"| {s} | {kind} | {b} | {len(rows)} | " + " | ".join(f"{c:.1f}" for c in cols) + " |")
     return 0
-
-
-def preset_icp_iters() -> int:
-    from deep_pe_ros.config import Config
-
-    return Config().icp_iters
 
 
 if __name__ == "__main__":

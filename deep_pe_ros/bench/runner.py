@@ -146,6 +146,7 @@ def _pair_record(pair: dict, set_name: str, opts: BenchOptions, evs: _Evaluators
     rec["oracle"] = bool(ok_cands.any())
     rec["oracle_in_shortlist"] = bool(ok_cands[shortlist(prep.cc, cfg)].any()) if len(cands) else False
     rec["timings_ms"] = dict(prep.timings_ms)
+    swept = {}                                 # δ sweep: candidate → success once refined (IRLS + final ICP)
     for row in evs.rows:
         ev = evs.get(row, cfg)
         if isinstance(ev, str):
@@ -174,10 +175,11 @@ def _pair_record(pair: dict, set_name: str, opts: BenchOptions, evs: _Evaluators
             by_delta = {}
             for d in opts.deltas:
                 sl = shortlist(prep.cc, cfg.replace(delta=d))
-                pick = sl[np.lexsort((np.arange(len(sl)), -all_scores[sl]))[0]]
-                T = refine(cands.T[pick], corr.P, corr.Q, cfg.refine_threshold, cfg.refine_iters)
-                T = icp.refine(T, prep.ctx.source, prep.ctx.target, cfg.icp_distance, cfg.icp_iters)
-                by_delta[str(d)] = bool(success(T))
+                pick = int(sl[np.lexsort((np.arange(len(sl)), -all_scores[sl]))[0]])
+                if pick not in swept:          # most δ, and most rows, pick the same few candidates
+                    T = refine(cands.T[pick], corr.P, corr.Q, cfg.refine_threshold, cfg.refine_iters)
+                    swept[pick] = bool(success(icp.refine_pair(T, prep.ctx, cfg)))
+                by_delta[str(d)] = swept[pick]
             m["success_by_delta"] = by_delta
         rec["methods"][row] = m
     for name, peer in peers.items():
@@ -188,7 +190,7 @@ def _pair_record(pair: dict, set_name: str, opts: BenchOptions, evs: _Evaluators
                                cfg.inlier_threshold)
         if err is None and np.isfinite(T).all():   # the same final ICP as the pipeline's, charged to the peer
             t0 = time.perf_counter()
-            T = icp.refine(T, prep.ctx.source, prep.ctx.target, cfg.icp_distance, cfg.icp_iters)
+            T = icp.refine_pair(T, prep.ctx, cfg)
             ms += (time.perf_counter() - t0) * 1e3
         rre, rte = pose_errors(T, T_gt)
         rec["methods"][name] = {"success": bool(success(T)) and err is None, "rre_deg": float(rre),
