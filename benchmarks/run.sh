@@ -5,7 +5,7 @@ D=.venv/bin/deep-pe
 $D data generate --kind indoor --split test --pairs 100 --seed 0 --bin hi --out datasets/test/indoor_hi
 $D data generate --kind indoor --split test --pairs 100 --seed 10000 --bin lo --out datasets/test/indoor_lo
 $D data generate --kind outdoor --split test --pairs 50 --seed 0 --out datasets/test/outdoor
-$D bench --data datasets/test/indoor_hi datasets/test/indoor_lo datasets/test/outdoor --out benchmarks/main   # cc..fsv, deep_pe, peers (rerun 2026-12-20 with the final ICP)
+$D bench --data datasets/test/indoor_hi datasets/test/indoor_lo datasets/test/outdoor --out benchmarks/main   # cc..fsv, deep_pe, peers (rerun 2026-12-20 with the final ICP, and again with the free-space stage on the published pose)
 # Ablations (paper Tables E/F): three models trained with the same 3-epoch budget, then benchmarked side by side.
 T="$D train --data datasets/train --val datasets/val --epochs 3 --workers 1 --threads 1 --cache runs/cache --seed 0"
 $T --out runs/abl_weighted_paa_3ep.pt

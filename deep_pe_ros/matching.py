@@ -6,16 +6,26 @@ import numpy as np
 
 from .structures import Correspondences, Features
 
+CPU_CHUNK = 256       # rows per GEMM block on a CPU (a power of two: a multiple of the GEMM's row tile)
+GPU_CHUNK = 4096
 
-def _knn(A: np.ndarray, B: np.ndarray, k: int, chunk: int = 4096, device: str = "cpu"):
+
+def _knn(A: np.ndarray, B: np.ndarray, k: int, chunk: int = 0, device: str = "cpu"):
     """K smallest feature distances sqrt(2 − 2⟨a, b⟩) from each row of A to B (unit rows), blocked GEMM
     on ``device`` (``auto`` = CUDA when torch sees one).
+
+    ``chunk`` rows of A per block (0: by device). On a CPU, blocks of a few hundred rows keep the block's
+    similarities in cache for the max / top-k; 4096-row blocks wrote and re-read 80 MB and made matching
+    on the real 3DMatch pair about 10 ms slower. A row's floats depend on where it falls in the GEMM's
+    row tiles; with blocks a multiple of the tile the tiles line up, so the result is the one-block one
+    (``test_exact_speedups``; a CPU whose sgemm tiles rows by 3 or 6 would differ in the last bit).
     """
     import torch
 
     from .devices import resolve_device
 
     dev = resolve_device(device)
+    chunk = int(chunk) or (CPU_CHUNK if dev.type == "cpu" else GPU_CHUNK)
     k = min(k, len(B))
     idx = np.empty((len(A), k), dtype=np.int64)
     dist = np.empty((len(A), k), dtype=np.float32)

@@ -141,8 +141,17 @@ def select(prep: Prepared, evaluator: Evaluator, config: Optional[Config] = None
     k = int(np.argmax(after)) if after is not None and len(top) > 1 else 0   # first maximum: ties keep the order
     pick, T, violation = top[k], poses[k], vs[k]
     t0 = time.perf_counter()
-    T = icp.refine_pair(T, ctx, cfg)
+    T_icp = icp.refine_pair(T, ctx, cfg)
     timings["refine"] += _ms(t0)
+    if pv is not None and not np.array_equal(T_icp, T):
+        # The free-space test judges the pose that is published: ICP can pull a nearly right pose out of
+        # free space (or push a wrong one into it). The stage was fitted on violations measured so.
+        t0 = time.perf_counter()
+        violation = float(pv.statistics(T_icp[None, :3, :3], T_icp[None, :3, 3], cfg.visibility_margin).violation[0])
+        timings["visibility"] += _ms(t0)
+        if after is not None:
+            after[k] = evaluator.chosen_confidence(float(scores.confidence[pick]), violation)
+    T = T_icp
     best = int(sl[pick])
     r = np.linalg.norm(ctx.corr.P.astype(np.float64) @ T[:3, :3].T + T[:3, 3] - ctx.corr.Q, axis=1)
     inliers = int((r < cfg.inlier_threshold).sum())

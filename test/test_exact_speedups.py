@@ -134,3 +134,21 @@ def test_int32_consensus_keys_rank_like_int64(n):
     # keys are distinct within a row, so the top-k sets and their order are fully determined
     assert torch.equal(torch.topk(key, 30, dim=1, sorted=True).indices, torch.topk(ref, 30, dim=1, sorted=True).indices)
     assert sc2pcr._topk_key(sc2, cols, seeds, sc2pcr.KEY32_MAX_N, comp).dtype == torch.int64
+
+
+@pytest.mark.parametrize("k", [1, 4])
+@pytest.mark.parametrize("rows", [1100, 2500])
+def test_feature_knn_does_not_depend_on_the_block_size(k, rows):
+    """Matching runs its GEMM in row blocks sized for the cache: the same floats as one block (the old
+    4096-row default held every pair's 2500 rows in one block).
+    """
+    rng = np.random.default_rng(3)
+    A = rng.random((rows, 33), dtype=np.float32)
+    B = rng.random((1700, 33), dtype=np.float32)
+    A /= np.linalg.norm(A, axis=1, keepdims=True)
+    B /= np.linalg.norm(B, axis=1, keepdims=True)
+    idx, dist = matching._knn(A, B, k, chunk=4096)
+    i2, d2 = matching._knn(A, B, k)                     # the CPU default, CPU_CHUNK rows a block
+    assert matching.CPU_CHUNK < rows
+    np.testing.assert_array_equal(i2, idx)
+    np.testing.assert_array_equal(d2, dist)

@@ -199,3 +199,31 @@ def test_free_space_rerank_prefers_the_less_confident_pose_that_does_not_violate
         assert res.best == 0 and res.visibility > 0.05 and res.confidence < 0.5
     else:
         assert res.best == 1 and res.visibility < 0.005 and res.confidence == pytest.approx(0.8, abs=0.05)
+
+
+def test_violation_and_confidence_are_those_of_the_published_pose(pairs):
+    """The free-space test judges the pose after the final ICP (what is published), not the one before."""
+    from deep_pe_ros import icp, sc2pcr
+    from deep_pe_ros.pipeline import Prepared, select
+    from deep_pe_ros.structures import Candidates
+
+    p, cfg, prep = _prepared(pairs["indoor"][0])
+    wrong = make_T(rotation_about(np.array([0.0, 1.0, 0.0]), np.deg2rad(12.0)), np.zeros(3)) @ p["T"]
+    one = Prepared(ctx=prep.ctx, candidates=Candidates.from_transforms(wrong[None]), cc=np.array([10.0]),
+                   timings_ms={})
+    cfg = cfg.replace(delta=1.0, free_space_rerank=1)
+    pv = vis.from_config(prep.ctx, cfg)
+
+    def violation(T):
+        return float(pv.statistics(T[None, :3, :3], T[None, :3, 3], cfg.visibility_margin).violation[0])
+
+    before = sc2pcr.refine(wrong, prep.ctx.corr.P, prep.ctx.corr.Q, cfg.refine_threshold, cfg.refine_iters)
+    after = icp.refine_pair(before, prep.ctx, cfg)
+    assert abs(violation(after) - violation(before)) > 1e-3          # ICP moved it enough to tell them apart
+    judge = _FreeSpaceJudge([0.9])
+    res = select(one, judge, cfg)
+    np.testing.assert_allclose(res.transform, after)
+    assert res.visibility == pytest.approx(violation(after))
+    assert res.confidence == pytest.approx(judge.chosen_confidence(0.9, violation(after)))
+    off = select(one, judge, cfg.replace(icp_iters=0))
+    assert off.visibility == pytest.approx(violation(before))

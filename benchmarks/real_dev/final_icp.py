@@ -13,6 +13,7 @@ registers (so the medians compare like with like), the translation in voxels of 
 from __future__ import annotations
 
 import argparse
+import time
 from collections import defaultdict
 from pathlib import Path
 
@@ -29,13 +30,23 @@ from deep_pe_ros.evaluators import get_evaluator
 from deep_pe_ros.icp import cloud
 from deep_pe_ros.metrics import is_success, pose_errors
 from deep_pe_ros.pipeline import prepare, select
+from deep_pe_ros.structures import Features
 
 
-def icp(src, tgt, T0, kind: str, dist: float, iters: int) -> np.ndarray:
+def icp(src, tgt, T0, kind: str, dist: float, iters: int, max_points: int = 0, seed: int = 0) -> np.ndarray:
+    """One ICP variant; ``max_points`` > 0 runs it on a seeded uniform subset of the source keypoints."""
     reg = o3d.pipelines.registration
     est = reg.TransformationEstimationPointToPlane() if kind == "plane" else reg.TransformationEstimationPointToPoint()
-    return reg.registration_icp(cloud(src), cloud(tgt), dist, T0, est,
-                                reg.ICPConvergenceCriteria(max_iteration=iters)).transformation
+    if max_points and len(src) > max_points:
+        keep = np.sort(np.random.default_rng(seed).choice(len(src), max_points, replace=False))
+        src = Features(xyz=src.xyz[keep], normals=src.normals[keep], fpfh=src.fpfh[keep], voxel_size=src.voxel_size)
+    threads = o3d.utility.get_max_threads()
+    o3d.utility.set_max_threads(1)          # as the shipped ICP runs (reproducible; timed like it)
+    try:
+        return reg.registration_icp(cloud(src), cloud(tgt), dist, T0, est,
+                                    reg.ICPConvergenceCriteria(max_iteration=iters)).transformation
+    finally:
+        o3d.utility.set_max_threads(threads)
 
 
 def pair_paths_of(data) -> list:
@@ -64,16 +75,24 @@ def answer_without_icp(path, evs: dict):
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("data", nargs="+", help="pair folders or single pair files")
-    ap.add_argument("--variants", default="plane:1,plane:2,point:1", help="KIND:VOXELS,... (plane / point)")
+    ap.add_argument("--variants", default="plane:1,plane:2,point:1",
+                    help="KIND:VOXELS[:MAX_POINTS],... (plane / point; MAX_POINTS: a seeded subset of the source "
+                    "keypoints, 0 = all)")
     ap.add_argument("--iters", type=int, default=20)
     args = ap.parse_args(argv)
-    variants = [(v.split(":")[0], float(v.split(":")[1])) for v in args.variants.split(",")]
-    names = ["no ICP"] + [f"{k}:{d:g}" for k, d in variants]
+    variants = [(f[0], float(f[1]), int(f[2]) if len(f) > 2 else 0)
+                for f in (v.split(":") for v in args.variants.split(","))]
+    names = ["no ICP"] + [f"{k}:{d:g}" + (f":{m}" if m else "") for k, d, m in variants]
+    icp_ms = defaultdict(list)
     evs, groups = {}, defaultdict(list)
     for set_name, path in tqdm(pair_paths_of(args.data), desc="pairs"):
         pair, kind, cfg, prep, res = answer_without_icp(path, evs)
-        poses = [res.transform] + [icp(prep.ctx.source, prep.ctx.target, res.transform, k, d * cfg.voxel_size,
-                                       args.iters) for k, d in variants]
+        poses = [res.transform]
+        for name, (k, d, m) in zip(names[1:], variants):
+            t0 = time.perf_counter()
+            poses.append(icp(prep.ctx.source, prep.ctx.target, res.transform, k, d * cfg.voxel_size, args.iters, m,
+                             cfg.seed))
+            icp_ms[name].append(1e3 * (time.perf_counter() - t0))
         errors = [pose_errors(T, pair["T"]) for T in poses]
         row = [(bool(is_success(T, pair["T"], kind, voxel=pair["voxel"])), rre, rte / cfg.voxel_size)
                for T, (rre, rte) in zip(poses, errors)]
@@ -89,6 +108,8 @@ def main(argv=None) -> int:
         err = " | ".join(f"{np.median(a[both, i, 1]):.2f} / {np.median(a[both, i, 2]):.2f}" if both.any() else "–"
                          for i in range(len(names)))
         print(f"| {s} | {kind} | {b} | {len(rows)} | {rr} | {err} |")
+    print("ICP median ms per pair over every pair: " +
+          ", ".join(f"{n} {np.median(v):.1f}" for n, v in icp_ms.items()))
     return 0
 
 

@@ -148,3 +148,20 @@ $D bench --data ../shared/data/real/dev --extra-weights deep_pe_raw=@none --extr
 $D bench --data datasets/test/indoor_hi datasets/test/indoor_lo datasets/test/outdoor --evaluators cc,mae,mse,fs_tcd,fsv,deep_pe \
    --extra-weights deep_pe_raw=@none --extra-weights "$NOFS" --peers "" --out benchmarks/trust_generated
 .venv/bin/python benchmarks/real_dev/per_pair.py
+# --- 2026-12-20 (evening): a seeded cap on ICP's source keypoints (measured, not taken), and the free-space
+#     stage judging the published (ICP-refined) pose: which violation, then the stage refitted and the reports again
+.venv/bin/python benchmarks/real_dev/final_icp.py ../shared/data/real/dev ../shared/data/real/3dmatch_demo.npz \
+    datasets/val/indoor_lo --variants plane:1,plane:1:2000,plane:1:1000,plane:1:500
+.venv/bin/python benchmarks/trust/violation_after_icp.py --cache runs/postvis2/val_indoor.jsonl \
+    datasets/val/indoor_lo datasets/val/indoor_hi datasets/val/indoor_none
+.venv/bin/python benchmarks/trust/violation_after_icp.py --cache runs/postvis2/val_outdoor.jsonl \
+    datasets/val_outdoor/outdoor datasets/val_outdoor/outdoor_lo datasets/val_outdoor/outdoor_none
+$V --weights deep_pe_ros/weights/deep_pe_indoor.pt --head deep_pe_ros/weights/deep_pe_indoor.trust.json \
+   --cache runs/vis_rows_postvis/indoor.jsonl datasets/val/indoor_lo datasets/val/indoor_hi datasets/val/indoor_none
+$V --weights deep_pe_ros/weights/deep_pe_outdoor.pt --head deep_pe_ros/weights/deep_pe_outdoor.trust.json \
+   --cache runs/vis_rows_postvis/outdoor.jsonl datasets/val_outdoor/outdoor datasets/val_outdoor/outdoor_lo \
+   datasets/val_outdoor/outdoor_none
+$D bench --data ../shared/data/real/dev --extra-weights deep_pe_raw=@none --extra-weights "$NOFS" --out benchmarks/real_dev
+$D bench --data datasets/test/indoor_hi datasets/test/indoor_lo datasets/test/outdoor --evaluators cc,mae,mse,fs_tcd,fsv,deep_pe \
+   --extra-weights deep_pe_raw=@none --extra-weights "$NOFS" --peers "" --out benchmarks/trust_generated
+.venv/bin/python benchmarks/real_dev/per_pair.py
