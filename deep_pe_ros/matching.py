@@ -15,8 +15,8 @@ def _knn(A: np.ndarray, B: np.ndarray, k: int, chunk: int = 0, device: str = "cp
     on ``device`` (``auto`` = CUDA when torch sees one).
 
     ``chunk`` rows of A per block (0: by device). On a CPU, blocks of a few hundred rows keep the block's
-    similarities in cache for the max / top-k; 4096-row blocks wrote and re-read 80 MB and made matching
-    on the real 3DMatch pair about 10 ms slower. A row's floats depend on where it falls in the GEMM's
+    similarities in cache for the max / top-k; one block of the real 3DMatch pair's 2500 rows wrote and
+    re-read 49 MB and made its matching about 10 ms slower. A row's floats depend on where it falls in the GEMM's
     row tiles; with blocks a multiple of the tile the tiles line up, so the result is the one-block one
     (``test_exact_speedups``; a CPU whose sgemm tiles rows by 3 or 6 would differ in the last bit).
     """
