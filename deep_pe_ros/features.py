@@ -34,6 +34,20 @@ def keypoint_cloud(points: np.ndarray, voxel_size: float, normal_radius: float, 
     return xyz, pc
 
 
+def fpfh(pc, radius: float, max_nn: int, rows: Optional[np.ndarray] = None) -> np.ndarray:
+    """FPFH (n×33 float64) of an Open3D cloud with normals, or of its ascending ``rows`` only.
+
+    Open3D's tensor-API FPFH runs on every core (the legacy one used one: per cloud 72 → 39 ms median
+    over the real pair and the dev clouds) and returns the same rows bit for bit on most clouds, whatever
+    the thread count; on some real scans a few dozen rows differ from the legacy function
+    (``benchmarks/features/tensor_fpfh.py``).
+    """
+    o3d = _o3d()
+    tp = o3d.t.geometry.PointCloud.from_legacy(pc, o3d.core.float64)
+    kw = {} if rows is None else {"indices": o3d.core.Tensor(np.asarray(rows, np.int64))}
+    return o3d.t.pipelines.registration.compute_fpfh_feature(tp, max_nn=int(max_nn), radius=float(radius), **kw).numpy()
+
+
 def compute(points: np.ndarray, voxel_size: float, normal_radius: float, fpfh_radius: float,
             normal_max_nn: int = 30, fpfh_max_nn: int = 100, viewpoint: Optional[Sequence[float]] = (0, 0, 0),
             max_keypoints: int = 0, rng_seed: int = 0, what: str = "cloud") -> Features:
@@ -42,12 +56,9 @@ def compute(points: np.ndarray, voxel_size: float, normal_radius: float, fpfh_ra
     Normals are oriented toward ``viewpoint`` (the sensor origin): Open3D leaves their sign arbitrary,
     and consistent signs roughly triple the inlier ratio of FPFH matches on real scans.
     """
-    o3d = _o3d()
     xyz, pc = keypoint_cloud(points, voxel_size, normal_radius, normal_max_nn, viewpoint, max_keypoints, rng_seed,
                              what)
-    fpfh = o3d.pipelines.registration.compute_fpfh_feature(
-        pc, o3d.geometry.KDTreeSearchParamHybrid(radius=fpfh_radius, max_nn=fpfh_max_nn))
-    desc = np.asarray(fpfh.data, dtype=np.float32).T.copy()
+    desc = np.asarray(fpfh(pc, fpfh_radius, fpfh_max_nn), dtype=np.float32)
     desc /= np.linalg.norm(desc, axis=1, keepdims=True) + 1e-6
     if not np.isfinite(desc).all():
         raise CloudError(f"{what}: FPFH produced non-finite values")

@@ -152,3 +152,28 @@ def test_feature_knn_does_not_depend_on_the_block_size(k, rows):
     assert matching.CPU_CHUNK < rows
     np.testing.assert_array_equal(i2, idx)
     np.testing.assert_array_equal(d2, dist)
+
+
+def test_fpfh_is_open3d_fpfh_on_every_thread_count():
+    """features.fpfh (Open3D's tensor API, every core) is the legacy FPFH on a generic cloud, full and for
+    chosen rows, and does not depend on the thread count.
+    """
+    import open3d as o3d
+
+    from deep_pe_ros.features import fpfh
+
+    rng = np.random.default_rng(5)
+    pc = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(rng.random((2500, 3))))
+    pc.estimate_normals(o3d.geometry.KDTreeSearchParamHybrid(radius=0.1, max_nn=30))
+    legacy = np.asarray(o3d.pipelines.registration.compute_fpfh_feature(
+        pc, o3d.geometry.KDTreeSearchParamHybrid(radius=0.15, max_nn=100)).data).T
+    full = fpfh(pc, 0.15, 100)
+    np.testing.assert_allclose(full, legacy, rtol=0, atol=1e-9)
+    rows = np.array([0, 7, 1200, 2499])
+    np.testing.assert_array_equal(fpfh(pc, 0.15, 100, rows), full[rows])
+    threads = o3d.utility.get_max_threads()
+    o3d.utility.set_max_threads(1)
+    try:
+        np.testing.assert_array_equal(fpfh(pc, 0.15, 100), full)
+    finally:
+        o3d.utility.set_max_threads(threads)

@@ -1,4 +1,4 @@
-"""Open3D's tensor-API FPFH (every core) against the legacy FPFH the pipeline uses (one core).
+"""Open3D's tensor-API FPFH (every core; the pipeline's since 2026-12-20) against the legacy FPFH (one core).
 
 For the real 3DMatch pair and every pair of a folder, the script computes each cloud's keypoints and
 normals as ``features.compute`` does (``features.keypoint_cloud``), then the FPFH both ways. It prints:
@@ -10,9 +10,10 @@ The script is not timed in CI and fits nothing.
 
     .venv/bin/python benchmarks/features/tensor_fpfh.py [../shared/data/real/dev]
 
-Why it is not the default: on most clouds the two agree to 1e-13, but on some real scans a few dozen
-rows differ by whole histogram counts. The shipped weights and every committed report were made with
-the legacy FPFH, and the rows that differ change correspondences and candidates (README, Speed).
+On most clouds the two agree to 1e-13, but on some real scans a few dozen rows differ by whole histogram
+counts, and those rows change correspondences and candidates. The shipped weights were trained with the
+legacy FPFH; the switch was made after the dev set, the generated test sets and the real pair registered
+as well with it as before (README, Speed).
 """
 
 from __future__ import annotations

@@ -23,6 +23,8 @@ from typing import Optional, Protocol, Sequence, Tuple
 
 import numpy as np
 
+from ..features import fpfh
+
 KINDS = ("fpfh", "fpfh_ms")
 
 
@@ -96,14 +98,12 @@ def _fpfh(points: np.ndarray, normal_radius: float, fpfh_radius: float, viewpoin
     pc.estimate_normals(o3d.geometry.KDTreeSearchParamHybrid(radius=normal_radius, max_nn=30))
     if viewpoint is not None:
         pc.orient_normals_towards_camera_location(np.asarray(viewpoint, dtype=np.float64))
-    search = o3d.geometry.KDTreeSearchParamHybrid(radius=fpfh_radius, max_nn=max_nn)
-    reg = o3d.pipelines.registration
     if rows is None:
-        desc = np.asarray(reg.compute_fpfh_feature(pc, search).data, dtype=np.float32).T.copy()
+        desc = np.asarray(fpfh(pc, fpfh_radius, max_nn), dtype=np.float32)
     else:       # Open3D returns the rows in ascending index order, whatever order they are asked in
         rows = np.asarray(rows, np.int64)
         asc = np.unique(rows)
-        desc = np.asarray(reg.compute_fpfh_feature(pc, search, asc.tolist()).data, dtype=np.float32).T
+        desc = np.asarray(fpfh(pc, fpfh_radius, max_nn, asc), dtype=np.float32)
         desc = desc[np.searchsorted(asc, rows)].copy()
     desc /= np.linalg.norm(desc, axis=1, keepdims=True) + 1e-6
     return np.asarray(pc.normals, dtype=np.float32), np.nan_to_num(desc)
