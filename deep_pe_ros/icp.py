@@ -10,6 +10,8 @@ of estimator and distance on the real dev set.
 
 from __future__ import annotations
 
+from contextlib import contextmanager
+
 import numpy as np
 
 from .structures import Features
@@ -24,6 +26,24 @@ def cloud(F: Features):
     return pc
 
 
+@contextmanager
+def one_open3d_thread():
+    """Open3D on one thread inside the block, the previous limit restored after it.
+
+    On several threads Open3D sums the ICP normal equations in a varying order, so the same call
+    returns poses that differ by ~1e-15 from run to run; on one thread it is reproducible bit for bit
+    (a registration must not depend on scheduling). The limit is process-wide, hence the restore.
+    """
+    import open3d as o3d
+
+    threads = o3d.utility.get_max_threads()
+    o3d.utility.set_max_threads(1)
+    try:
+        yield
+    finally:
+        o3d.utility.set_max_threads(threads)
+
+
 def refine(T0: np.ndarray, source: Features, target: Features, distance: float, iters: int) -> np.ndarray:
     """``T0`` refined by point-to-plane ICP of the source keypoints on the target's (``iters`` 0: ``T0``).
 
@@ -35,17 +55,10 @@ def refine(T0: np.ndarray, source: Features, target: Features, distance: float, 
     import open3d as o3d
 
     reg = o3d.pipelines.registration
-    # On several threads Open3D sums the ICP normal equations in a varying order, so the same call
-    # returns poses that differ by ~1e-15 from run to run; on one thread it is reproducible bit for bit
-    # (a registration must not depend on scheduling). The limit is process-wide: restore it.
-    threads = o3d.utility.get_max_threads()
-    o3d.utility.set_max_threads(1)
-    try:
+    with one_open3d_thread():
         result = reg.registration_icp(cloud(source), cloud(target), float(distance), T0,
                                       reg.TransformationEstimationPointToPlane(),
                                       reg.ICPConvergenceCriteria(max_iteration=int(iters)))
-    finally:
-        o3d.utility.set_max_threads(threads)
     T = np.asarray(result.transformation, dtype=np.float64)
     if not np.isfinite(T).all() or len(result.correspondence_set) < 3:
         return T0

@@ -161,6 +161,7 @@ def test_fpfh_is_open3d_fpfh_on_every_thread_count():
     import open3d as o3d
 
     from deep_pe_ros.features import fpfh
+    from deep_pe_ros.icp import one_open3d_thread
 
     rng = np.random.default_rng(5)
     pc = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(rng.random((2500, 3))))
@@ -171,9 +172,5 @@ def test_fpfh_is_open3d_fpfh_on_every_thread_count():
     np.testing.assert_allclose(full, legacy, rtol=0, atol=1e-9)
     rows = np.array([0, 7, 1200, 2499])
     np.testing.assert_array_equal(fpfh(pc, 0.15, 100, rows), full[rows])
-    threads = o3d.utility.get_max_threads()
-    o3d.utility.set_max_threads(1)
-    try:
+    with one_open3d_thread():
         np.testing.assert_array_equal(fpfh(pc, 0.15, 100), full)
-    finally:
-        o3d.utility.set_max_threads(threads)

@@ -27,7 +27,7 @@ from deep_pe_ros.config import preset
 from deep_pe_ros.data import load_pair
 from deep_pe_ros.data.store import pair_paths
 from deep_pe_ros.evaluators import get_evaluator
-from deep_pe_ros.icp import cloud
+from deep_pe_ros.icp import cloud, one_open3d_thread
 from deep_pe_ros.metrics import is_success, pose_errors
 from deep_pe_ros.pipeline import prepare, select
 from deep_pe_ros.structures import Features
@@ -40,13 +40,9 @@ def icp(src, tgt, T0, kind: str, dist: float, iters: int, max_points: int = 0, s
     if max_points and len(src) > max_points:
         keep = np.sort(np.random.default_rng(seed).choice(len(src), max_points, replace=False))
         src = Features(xyz=src.xyz[keep], normals=src.normals[keep], fpfh=src.fpfh[keep], voxel_size=src.voxel_size)
-    threads = o3d.utility.get_max_threads()
-    o3d.utility.set_max_threads(1)          # as the shipped ICP runs (reproducible; timed like it)
-    try:
+    with one_open3d_thread():               # as the shipped ICP runs (reproducible; timed like it)
         return reg.registration_icp(cloud(src), cloud(tgt), dist, T0, est,
                                     reg.ICPConvergenceCriteria(max_iteration=iters)).transformation
-    finally:
-        o3d.utility.set_max_threads(threads)
 
 
 def pair_paths_of(data) -> list:

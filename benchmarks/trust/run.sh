@@ -139,11 +139,15 @@ $G --kind indoor --split val --pairs 40 --seed 0 --bin lo --out datasets/val/ind
 # runs/ only were left out)
 $G --kind indoor --split val --pairs 40 --seed 10000 --bin hi --out datasets/val/indoor_hi
 $G --kind indoor --split val --pairs 20 --seed 20000 --bin none --out datasets/val/indoor_none
-$V --weights deep_pe_ros/weights/deep_pe_indoor.pt --head deep_pe_ros/weights/deep_pe_indoor.trust.json \
-   --cache runs/vis_rows_icp/indoor.jsonl datasets/val/indoor_lo datasets/val/indoor_hi datasets/val/indoor_none
-$V --weights deep_pe_ros/weights/deep_pe_outdoor.pt --head deep_pe_ros/weights/deep_pe_outdoor.trust.json \
-   --cache runs/vis_rows_icp/outdoor.jsonl datasets/val_outdoor/outdoor datasets/val_outdoor/outdoor_lo \
-   datasets/val_outdoor/outdoor_none
+# both heads' free-space stages, rows cached under $1 (the same val pairs every time)
+fit_stages() {
+  $V --weights deep_pe_ros/weights/deep_pe_indoor.pt --head deep_pe_ros/weights/deep_pe_indoor.trust.json \
+     --cache "$1"/indoor.jsonl datasets/val/indoor_lo datasets/val/indoor_hi datasets/val/indoor_none
+  $V --weights deep_pe_ros/weights/deep_pe_outdoor.pt --head deep_pe_ros/weights/deep_pe_outdoor.trust.json \
+     --cache "$1"/outdoor.jsonl datasets/val_outdoor/outdoor datasets/val_outdoor/outdoor_lo \
+     datasets/val_outdoor/outdoor_none
+}
+fit_stages runs/vis_rows_icp
 $D bench --data ../shared/data/real/dev --extra-weights deep_pe_raw=@none --extra-weights "$NOFS" --out benchmarks/real_dev
 $D bench --data datasets/test/indoor_hi datasets/test/indoor_lo datasets/test/outdoor --evaluators cc,mae,mse,fs_tcd,fsv,deep_pe \
    --extra-weights deep_pe_raw=@none --extra-weights "$NOFS" --peers "" --out benchmarks/trust_generated
@@ -156,11 +160,7 @@ $D bench --data datasets/test/indoor_hi datasets/test/indoor_lo datasets/test/ou
     datasets/val/indoor_lo datasets/val/indoor_hi datasets/val/indoor_none
 .venv/bin/python benchmarks/trust/violation_after_icp.py --cache runs/postvis2/val_outdoor.jsonl \
     datasets/val_outdoor/outdoor datasets/val_outdoor/outdoor_lo datasets/val_outdoor/outdoor_none
-$V --weights deep_pe_ros/weights/deep_pe_indoor.pt --head deep_pe_ros/weights/deep_pe_indoor.trust.json \
-   --cache runs/vis_rows_postvis/indoor.jsonl datasets/val/indoor_lo datasets/val/indoor_hi datasets/val/indoor_none
-$V --weights deep_pe_ros/weights/deep_pe_outdoor.pt --head deep_pe_ros/weights/deep_pe_outdoor.trust.json \
-   --cache runs/vis_rows_postvis/outdoor.jsonl datasets/val_outdoor/outdoor datasets/val_outdoor/outdoor_lo \
-   datasets/val_outdoor/outdoor_none
+fit_stages runs/vis_rows_postvis
 $D bench --data ../shared/data/real/dev --extra-weights deep_pe_raw=@none --extra-weights "$NOFS" --out benchmarks/real_dev
 $D bench --data datasets/test/indoor_hi datasets/test/indoor_lo datasets/test/outdoor --evaluators cc,mae,mse,fs_tcd,fsv,deep_pe \
    --extra-weights deep_pe_raw=@none --extra-weights "$NOFS" --peers "" --out benchmarks/trust_generated

@@ -20,14 +20,14 @@ from pathlib import Path
 import numpy as np
 from tqdm import tqdm
 
-from deep_pe_ros import icp
+from deep_pe_ros import icp, visibility
 from deep_pe_ros.confidence import VISIBILITY_SIGNS, fit_logistic, sigmoid, visibility_matrix
 from deep_pe_ros.config import preset
 from deep_pe_ros.data import load_pair
 from deep_pe_ros.data.store import pair_paths
 from deep_pe_ros.evaluators import get_evaluator
 from deep_pe_ros.metrics import expected_calibration_error, is_success
-from deep_pe_ros.pipeline import _pair_visibility, prepare, select
+from deep_pe_ros.pipeline import prepare, select
 from deep_pe_ros.structures import Cloud
 
 NO_OVERLAP = 0.05          # as fit_visibility.py: below it a pair counts as wrong whatever the pose
@@ -57,7 +57,7 @@ def rows_of(dirs, cache: Path) -> list:
                 if res.best < 0 or res.visibility is None or res.confidences is None:
                     continue
                 T1 = icp.refine_pair(res.transform, prep.ctx, cfg)
-                pv = _pair_visibility(prep.ctx, cfg)
+                pv = visibility.from_config(prep.ctx, cfg)
                 v1 = float(pv.statistics(T1[None, :3, :3], T1[None, :3, 3], cfg.visibility_margin).violation[0])
                 pick = int(np.flatnonzero(res.shortlist == res.best)[0])
                 ok = bool(is_success(T1[None], p["T"], kind, voxel=cfg.voxel_size)[0]) and p["overlap"] >= NO_OVERLAP
