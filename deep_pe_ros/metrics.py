@@ -113,3 +113,35 @@ def expected_calibration_error(confidence: np.ndarray, correct: np.ndarray, bins
     ece = float(np.sum(count[count > 0] / n * np.abs(acc - mean_conf)[count > 0])) if n else float("nan")
     return Calibration(ece=ece, edges=np.linspace(0.0, 1.0, bins + 1), count=count, confidence=mean_conf,
                        accuracy=acc)
+
+
+@dataclass(frozen=True)
+class EceIfCalibrated:
+    """How large ECE gets on these confidences when they *are* the success probabilities."""
+
+    median: float              # median ECE over the draws
+    p90: float                 # 90th percentile
+    p_value: float             # share of draws whose ECE is at least the observed one
+
+
+def ece_if_calibrated(confidence: np.ndarray, observed_ece: float, bins: int = 10, draws: int = 4000,
+                      seed: int = 0) -> EceIfCalibrated:
+    """ECE's spread under perfect calibration (consistency resampling, Bröcker & Smith 2007).
+
+    On a few dozen pairs ECE is far from zero even for a perfectly calibrated confidence: each bin's
+    success rate is a handful of coin flips. Outcomes are drawn as Bernoulli(confidence) ``draws`` times
+    with the same bins as :func:`expected_calibration_error`; a small ``p_value`` says the observed ECE is
+    more than sampling noise. Seeded, so a report is reproducible.
+    """
+    conf = np.asarray(confidence, dtype=np.float64).ravel()
+    conf = np.clip(conf[np.isfinite(conf)], 0.0, 1.0)
+    if conf.size == 0 or not np.isfinite(observed_ece):
+        return EceIfCalibrated(float("nan"), float("nan"), float("nan"))
+    idx = np.minimum(np.floor(conf * bins).astype(np.int64), bins - 1)
+    onehot = np.zeros((conf.size, bins))
+    onehot[np.arange(conf.size), idx] = 1.0
+    y = np.random.default_rng(seed).random((draws, conf.size)) < conf
+    # Σ_b (n_b / n) |acc_b − conf_b| = Σ_b |Σ_{i ∈ b} (y_i − c_i)| / n
+    ece = np.abs((y - conf) @ onehot).sum(axis=1) / conf.size
+    return EceIfCalibrated(median=float(np.median(ece)), p90=float(np.quantile(ece, 0.9)),
+                           p_value=float(np.mean(ece >= observed_ece - 1e-12)))

@@ -15,7 +15,7 @@ import pytest
 
 from deep_pe_ros.bench import peers as peers_mod
 from deep_pe_ros.bench import runner as runner_mod
-from deep_pe_ros.bench.report import _gate, failure_detection, groups_of, overlap_bin, write_report
+from deep_pe_ros.bench.report import _gate, failure_detection, failure_scenes, groups_of, overlap_bin, write_report
 from deep_pe_ros.bench.runner import BenchOptions, run_bench
 from deep_pe_ros.data import generate
 from deep_pe_ros.geometry import make_T
@@ -59,8 +59,11 @@ def test_tiny_bench_writes_every_table(tiny_sets, tmp_path, monkeypatch):
     assert len(recs) == 2 and {"cc", "mae", "fs_tcd", "fgr"} <= set(recs[0]["methods"])
     # Resuming with the same options reuses every record instead of recomputing.
     before = (out / "records.jsonl").read_text()
-    run_bench(opts)
+    assert "resumed from records.jsonl" not in md
+    md = run_bench(opts)
     assert (out / "records.jsonl").read_text() == before
+    pair_s = sum(r["pair_wall_ms"] for r in recs) / 1e3
+    assert f"(0 pairs run now; 2 resumed from records.jsonl, {pair_s:.0f} s of pair time when they ran)" in md
 
 
 @pytest.mark.slow
@@ -166,8 +169,8 @@ def test_failure_detection_figures(tmp_path):
     md = write_report(recs, _opts(tmp_path), tmp_path, machine="test", wall_s=0.0)
     assert "## Failure detection: confidence and gates" in md
     assert "### At the run's default λ = 0.5" in md
-    assert ("| dev | deep_pe | confidence < 0.5 or gate | 100.0 % (2/2) | 66.7 % (2/3) | 50.0 % (1/2) |") in md
-    assert "| dev | cc | failed flag (no confidence, any λ) | 50.0 % (1/2) | 66.7 % (2/3) | 50.0 % (1/2) |" in md
+    assert "| dev | deep_pe | confidence < 0.5 or gate | 100.0 % (2/2) | 66.7 % (2/3) | 50.0 % (1/2) | 0 |" in md
+    assert "| dev | cc | failed flag (no confidence, any λ) | 50.0 % (1/2) | 66.7 % (2/3) | 50.0 % (1/2) | 0 |" in md
     assert "| deep_pe | dev | 2 / 3 / 2 | 50 / 33 / 0 | 100 / 67 / 50 | 100 / 100 / 50 |" in md
     assert "### Evaluators without a confidence (failed flag, independent of λ)" in md
     rows = list(csv.DictReader((tmp_path / "failure_detection.csv").open()))
@@ -193,7 +196,12 @@ def test_calibration_table_and_plot(tmp_path):
     ece = {(r["group"], r["method"]): float(r["ece"]) for r in csv.DictReader((tmp_path / "ece.csv").open())}
     assert ece[("dev", "deep_pe")] == pytest.approx(0.46)
     assert ("dev", "cc") not in ece
-    assert "| deep_pe | dev | 5 | 0.580 | 40.0 | 0.460 | 0 0 1 0 1 0 1 0 1 1 |" in md
+    row = next(r for r in csv.DictReader((tmp_path / "ece.csv").open()) if r["method"] == "deep_pe")
+    null_med, null_p90, p = (float(row[k]) for k in ("ece_if_calibrated_median", "ece_if_calibrated_p90", "p_value"))
+    # five confidences each in its own bin: a calibrated draw's ECE is mean |y_i - c_i|, at most 0.48 here
+    assert 0.0 < null_med <= null_p90 <= 0.48 and 0.0 < p < 1.0
+    assert (f"| deep_pe | dev | 5 | 0.580 | 40.0 | 0.460 | {null_med:.3f} / {null_p90:.3f} | {p:.2f} | "
+            "0 0 1 0 1 0 1 0 1 1 |") in md
     rel = [r for r in csv.DictReader((tmp_path / "reliability.csv").open()) if r["group"] == "dev"]
     assert len(rel) == 10 and [int(r["pairs"]) for r in rel] == [0, 0, 1, 0, 1, 0, 1, 0, 1, 1]
     assert (tmp_path / "reliability_dev.png").read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
@@ -289,3 +297,19 @@ def test_resume_signature_follows_the_models(tmp_path):
     head.write_text('{"refitted": true}')
     assert opts.signature() != a
     assert BenchOptions(data=[], out=str(tmp_path)).signature() != a
+
+
+def test_a_pair_that_the_final_icp_registers_without_a_correct_candidate_is_a_correct_answer(tmp_path):
+    """No correct candidate, but a correct published pose: flagging it would be a false alarm."""
+    rescued = _record("F", False, {"deep_pe": _method(True, 0.9), "cc": _method(True)})
+    recs = _five() + [rescued]
+    d = failure_detection(recs, "deep_pe", 0.5)
+    assert (d["failure_scenes_flagged"], d["failure_scenes"]) == (2, 2)     # A and B, as without F
+    assert (d["correct_flagged"], d["correct"], d["rescued"]) == (1, 3, 1)
+    assert failure_scenes(recs, np.array([False, False, False, True, True, True])).tolist() == \
+        [True, True, False, False, False, False]
+    md = write_report(recs, _opts(tmp_path), tmp_path, machine="test", wall_s=0.0)
+    assert "| dev | deep_pe | confidence < 0.5 or gate | 100.0 % (2/2) | 66.7 % (2/3) | 33.3 % (1/3) | 1 |" in md
+    fs = [r for r in csv.DictReader((tmp_path / "fsrr.csv").open())
+          if r["method"] == "deep_pe" and r["group"] == "dev" and r["lambda"] == "0.5"]
+    assert fs[0]["failure_scenes"] == "2" and float(fs[0]["fsrr"]) == 0.5     # B is flagged by its gate only

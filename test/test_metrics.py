@@ -65,3 +65,28 @@ def test_expected_calibration_error_hand_computed():
     assert metrics.expected_calibration_error([0.3, 0.7], [True, True], bins=10).count[[3, 7]].tolist() == [1, 1]
     assert metrics.expected_calibration_error([0.8, 0.8], [True, False]).ece == pytest.approx(0.3)
     assert np.isnan(metrics.expected_calibration_error([], []).ece)
+
+
+def test_ece_if_calibrated_is_zero_for_certain_confidences_and_flags_a_miscalibrated_one():
+    # confidences of exactly 0 or 1 are deterministic outcomes: a calibrated draw has ECE 0
+    null = metrics.ece_if_calibrated([0.0, 1.0, 1.0], 0.0)
+    assert null.median == 0.0 and null.p90 == 0.0 and null.p_value == 1.0
+    # 200 answers at confidence 0.9, all wrong: ECE 0.9, far outside what calibration would give
+    conf, ok = np.full(200, 0.9), np.zeros(200, bool)
+    obs = metrics.expected_calibration_error(conf, ok).ece
+    null = metrics.ece_if_calibrated(conf, obs)
+    assert obs == pytest.approx(0.9) and null.p90 < 0.1 and null.p_value == 0.0
+
+
+def test_ece_if_calibrated_matches_the_binned_ece_of_each_draw_and_is_seeded():
+    rng = np.random.default_rng(3)
+    conf = rng.random(25)
+    a = metrics.ece_if_calibrated(conf, 0.1, draws=500, seed=7)
+    assert a == metrics.ece_if_calibrated(conf, 0.1, draws=500, seed=7)
+    # the vectorized draws equal expected_calibration_error on the same Bernoulli outcomes
+    y = np.random.default_rng(7).random((500, conf.size)) < conf
+    direct = np.array([metrics.expected_calibration_error(conf, row).ece for row in y])
+    assert a.median == pytest.approx(float(np.median(direct)), abs=1e-12)
+    assert a.p_value == pytest.approx(float(np.mean(direct >= 0.1 - 1e-12)))
+    # few pairs: a perfectly calibrated confidence still shows a sizeable ECE
+    assert a.median > 0.1

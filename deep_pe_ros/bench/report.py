@@ -9,7 +9,7 @@ from typing import Dict, List, Optional
 
 import numpy as np
 
-from ..metrics import expected_calibration_error, false_alarm_rate, fsrr
+from ..metrics import ece_if_calibrated, expected_calibration_error, false_alarm_rate, fsrr
 
 IR_BUCKETS = (0.0, 0.01, 0.02, 0.05, 0.10, 0.20, 1.01)
 STAGES = ("features", "matching", "sc2pcr")
@@ -162,19 +162,29 @@ def failure_detection(recs: List[dict], method: str, lam: Optional[float], lam_d
         conf = np.array([np.nan if m.get("confidence") is None else m["confidence"] for m in ms], float)
         gate = np.array([_gate(m, lam_default) for m in ms], bool)
         flag = (conf < lam) | gate
-    fail_scene = np.array([not r["oracle"] for r in recs], bool)
     succ = np.array([bool(m["success"]) for m in ms], bool)
+    fail_scene = failure_scenes(recs, succ)
 
     def share(mask):
         return (int(flag[mask].sum()), int(mask.sum()), float(flag[mask].mean()) if mask.any() else float("nan"))
 
-    out = {"pairs": len(recs)}
+    out = {"pairs": len(recs), "rescued": int((succ & ~np.array([r["oracle"] for r in recs], bool)).sum())}
     for key, mask in (("failure_scenes", fail_scene), ("wrong", ~succ), ("correct", succ)):
         k, n, f = share(mask)
         out[key] = n
         out[f"{key}_flagged"] = k
         out[f"{key}_flagged_rate"] = f
     return out
+
+
+def failure_scenes(recs: List[dict], success: np.ndarray) -> np.ndarray:
+    """Pairs whose candidates hold no correct pose *and* whose answer is wrong.
+
+    The paper's failure scene (no correct candidate) assumed that nothing after the evaluator can make
+    a pose correct, so "failed" was the only right answer. The final ICP sometimes does: such a pair is
+    a correct answer, and flagging it would be a false alarm, so it is counted there, not here.
+    """
+    return np.array([not r["oracle"] for r in recs], bool) & ~np.asarray(success, bool)
 
 
 def _share_cell(d, key, nd=0, counts=False):
@@ -185,7 +195,8 @@ def _share_cell(d, key, nd=0, counts=False):
 
 
 def write_report(records: List[dict], opts, out: Path, machine: str, wall_s: float, engine: str = "",
-                 errors: Optional[List[dict]] = None) -> str:
+                 errors: Optional[List[dict]] = None, resumed: Optional[Dict[str, float]] = None) -> str:
+    """``resumed``: pair key → its own pair time (s) for pairs taken from records.jsonl, not run now."""
     sets = _sets(records)
     methods = _methods(records)
     by_set = {s: [r for r in records if r["set"] == s] for s in sets}
@@ -201,7 +212,9 @@ def write_report(records: List[dict], opts, out: Path, machine: str, wall_s: flo
     md = ["# deep-pe bench report", "",
           "Pairs: " + ", ".join(f"{s} {len(by_set[s])}" for s in sets) + f". δ = {opts.delta}. "
           f"Machine: {machine}. Wall time of this run: {wall_s:.0f} s"
-          + (f", {engine}" if engine else "") + ".", ""]
+          + (f", {engine}" if engine else "")
+          + (f" ({len(records) - len(resumed)} pairs run now; {len(resumed)} resumed from records.jsonl, "
+             f"{sum(resumed.values()):.0f} s of pair time when they ran)" if resumed else "") + ".", ""]
     if errors:
         md += [f"Pairs that raised ({len(errors)}; left out of every table, tried again by a rerun): "
                + "; ".join(f"{e['set']}/{e['pair']}: {e['error']}" for e in errors), ""]
@@ -273,8 +286,8 @@ def write_report(records: List[dict], opts, out: Path, machine: str, wall_s: flo
                     continue
                 conf = np.array([np.nan if r["methods"][m]["confidence"] is None else r["methods"][m]["confidence"]
                                  for r in recs], float)
-                fail_scene = np.array([not r["oracle"] for r in recs])
-                succ = np.array([r["methods"][m]["success"] for r in recs])
+                succ = np.array([r["methods"][m]["success"] for r in recs], bool)
+                fail_scene = failure_scenes(recs, succ)
                 for lam in opts.lambdas:
                     f, fa = fsrr(conf, fail_scene, lam), false_alarm_rate(conf, succ, lam)
                     fs_rows.append({"method": m, "set": recs[0]["set"], "group": g, "lambda": lam, "fsrr": f,
@@ -284,7 +297,8 @@ def write_report(records: List[dict], opts, out: Path, machine: str, wall_s: flo
                             [f"{_fmt(100 * fsrr(conf, fail_scene, lam), 0)} / "
                              f"{_fmt(100 * false_alarm_rate(conf, succ, lam), 0)}" for lam in opts.lambdas])
         md += ["## Table 6 analog: failure-scene recognition vs λ", "",
-               "Each cell: FSRR (%) = share of failure scenes (no correct candidate) flagged failed (confidence < λ) / "
+               "Each cell: FSRR (%) = share of failure scenes (no correct candidate, and the refined answer "
+               "wrong too) flagged failed (confidence < λ) / "
                "share of successful registrations wrongly flagged failed (%).", "",
                _table(["method", "group", "#failure scenes / #successes"] + [f"λ={lam}" for lam in opts.lambdas],
                       rows), ""]
@@ -405,23 +419,27 @@ def _failure_detection_section(groups, evaluators, conf_methods, lambdas, lam_de
                               for d in ds])
                 dh = failure_detection(recs, m, lam_default, lam_default)
                 head.append([g, m, f"confidence < {lam_default:g} or gate"] +
-                            [_share_cell(dh, k, 1, True) for k in ("failure_scenes", "wrong", "correct")])
+                            [_share_cell(dh, k, 1, True) for k in ("failure_scenes", "wrong", "correct")]
+                            + [str(dh["rescued"])])
             else:
                 d = failure_detection(recs, m, None, lam_default)
                 csv_rows.append({"group": g, "method": m, "lambda": "", "rule": "failed flag (no confidence)", **d})
                 cells = [_share_cell(d, k, 1, True) for k in ("failure_scenes", "wrong", "correct")]
                 plain.append([m, g, f"{d['failure_scenes']} / {d['wrong']} / {d['correct']}"] + cells)
-                head.append([g, m, "failed flag (no confidence, any λ)"] + cells)
+                head.append([g, m, "failed flag (no confidence, any λ)"] + cells + [str(d["rescued"])])
     md += ["## Failure detection: confidence and gates", "",
            "Three shares per evaluator and group: failure scenes flagged (no correct candidate among all "
-           "candidates) / wrong answers flagged (the chosen, refined pose is not a success) / correct answers "
-           "flagged (false alarms). Flagged at λ: confidence < λ, or one of the pipeline's other gates fired "
+           "candidates, and the refined answer wrong too: a pair that the final ICP registers although no "
+           "candidate was correct counts as a correct answer; the last column says how many) / wrong answers "
+           "flagged (the chosen, refined pose is not a success) / correct answers flagged (false alarms). "
+           "Flagged at λ: confidence < λ, or one of the pipeline's other gates fired "
            "(free-space violation above max_violation, too few correspondences). Evaluators without a confidence "
            "are flagged only by their failed flag (too few inliers, free-space violation), the same at every λ.",
            "",
            f"### At the run's default λ = {lam_default:g}", "",
            _table(["group", "method", "flagged by", "failure scenes flagged", "wrong answers flagged",
-                   "correct answers flagged (false alarms)"], head), ""]
+                   "correct answers flagged (false alarms)", "correct answers without a correct candidate"],
+                  head), ""]
     if sweep:
         md += ["### Evaluators with a confidence, vs λ", "",
                "Each cell: failure scenes / wrong answers / correct answers flagged (%).", "",
@@ -447,10 +465,14 @@ def _calibration_section(groups, conf_methods):
             conf = np.array([x["confidence"] for x in ms], float)
             ok = np.array([bool(x["success"]) for x in ms])
             cal = expected_calibration_error(conf, ok, ECE_BINS)
+            null = ece_if_calibrated(conf, cal.ece, ECE_BINS)
             ece_rows.append({"group": g, "method": m, "pairs": len(ms), "mean_confidence": float(conf.mean()),
-                             "success_rate": float(ok.mean()), "ece": cal.ece})
+                             "success_rate": float(ok.mean()), "ece": cal.ece,
+                             "ece_if_calibrated_median": null.median, "ece_if_calibrated_p90": null.p90,
+                             "p_value": null.p_value})
             rows.append([m, g, str(len(ms)), _fmt(float(conf.mean()), 3), _fmt(100 * float(ok.mean())),
-                         _fmt(cal.ece, 3), " ".join(str(int(c)) for c in cal.count)])
+                         _fmt(cal.ece, 3), f"{_fmt(null.median, 3)} / {_fmt(null.p90, 3)}", _fmt(null.p_value, 2),
+                         " ".join(str(int(c)) for c in cal.count)])
             for b in range(ECE_BINS):
                 rel_rows.append({"group": g, "method": m, "bin": b, "lo": float(cal.edges[b]),
                                  "hi": float(cal.edges[b + 1]), "pairs": int(cal.count[b]),
@@ -459,9 +481,13 @@ def _calibration_section(groups, conf_methods):
         return [], [], []
     md = ["## Calibration: reliability and ECE", "",
           f"The chosen pose's confidence in {ECE_BINS} equal-width bins on [0, 1] against the observed success rate "
-          "of that pose; ECE = Σ_b (n_b / n) · |success rate_b − mean confidence_b|.", "",
+          "of that pose; ECE = Σ_b (n_b / n) · |success rate_b − mean confidence_b|. On few pairs ECE is "
+          "large even for a perfect confidence, so beside it: the ECE of the same confidences when each is the "
+          "true success probability (4000 seeded Bernoulli draws of the outcomes: median / 90th percentile), "
+          "and p = the share of those draws with an ECE at least the observed one (small p: miscalibrated "
+          "beyond sampling noise).", "",
           _table(["method", "group", "pairs", "mean confidence", "RR (%)", "ECE",
-                  f"pairs per bin ({ECE_BINS} bins, 0 → 1)"], rows), ""]
+                  "ECE if calibrated (median / 90 %)", "p", f"pairs per bin ({ECE_BINS} bins, 0 → 1)"], rows), ""]
     return md, ece_rows, rel_rows
 
 
@@ -477,7 +503,7 @@ def _violation_section(records, methods, sets, by_set) -> List[str]:
 
     ``sets`` / ``by_set``: the groups to report (names and their records).
 
-    A cell "a / b": share of failure scenes (no correct candidate) whose chosen pose violates more than
+    A cell "a / b": share of failure scenes (see :func:`failure_scenes`) whose chosen pose violates more than
     the gate (a), share of successful registrations that do (b, false alarms). For evaluators with a
     confidence, "+λ" rows combine both flags: failed = confidence < λ or violation > gate.
     """
@@ -488,8 +514,8 @@ def _violation_section(records, methods, sets, by_set) -> List[str]:
             if not recs:
                 continue
             v = np.array([r["methods"][m]["violation"] for r in recs], float)
-            fail_scene = np.array([not r["oracle"] for r in recs])
-            succ = np.array([r["methods"][m]["success"] for r in recs])
+            succ = np.array([r["methods"][m]["success"] for r in recs], bool)
+            fail_scene = failure_scenes(recs, succ)
             conf = [r["methods"][m].get("confidence") for r in recs]
             med_ok = _fmt(100 * np.median(v[succ]), 2) if succ.any() else "–"
             med_fail = _fmt(100 * np.median(v[fail_scene]), 2) if fail_scene.any() else "–"

@@ -294,6 +294,7 @@ def run_bench(opts: BenchOptions, workers: Optional[int] = None, address: Option
         raise ValueError(f"--pairs: no pair file matches {opts.pairs!r}")
     keys = [f"{s}/{p.stem}" for s, p in jobs]
     records: Dict[str, dict] = {k: done[(s, p.stem)] for k, (s, p) in zip(keys, jobs) if (s, p.stem) in done}
+    resumed = {k: r.get("pair_wall_ms", 0.0) / 1e3 for k, r in records.items()}
     todo = ((k, (s, str(p), p.read_bytes())) for k, (s, p) in zip(keys, jobs) if k not in records)
     errors: List[dict] = []
     t_start = time.perf_counter()
@@ -316,7 +317,7 @@ def run_bench(opts: BenchOptions, workers: Optional[int] = None, address: Option
         raise RuntimeError(f"no pair could be benchmarked ({errors[0]['set']}/{errors[0]['pair']}: "
                            f"{errors[0]['error']})")
     md = write_report(ordered, opts, out, machine=machine(), wall_s=time.perf_counter() - t_start,
-                      engine=engine.describe(), errors=errors)
+                      engine=engine.describe(), errors=errors, resumed=resumed)
     return md
 
 
