@@ -260,7 +260,8 @@ class Pipeline:
 
     def register(self, source: CloudLike, target: CloudLike, hypotheses: Optional[np.ndarray] = None) -> Result:
         """Register one pair. When ``target`` is the same as the last pair's (a keyframe, a latched map),
-        its keypoints, FPFH, Deep-PE features and range image are reused (``target_reuses`` counts it).
+        its keypoints, FPFH, Deep-PE features, neighbour grid and range image are reused (``target_reuses``
+        counts it).
         """
         t0 = time.perf_counter()
         key = self._target_key(target)

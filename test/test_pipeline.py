@@ -92,9 +92,18 @@ def test_unchanged_target_is_described_once(real_pair, one_torch_thread):
     src2 = real_pair["src"][::2]
     second = pipe.register(src2, tgt)
     assert not first.target_reused and second.target_reused and pipe.target_reuses == 1
+    # Deep-PE's neighbour grid over the target's fine points and its target-side encodings too
+    assert pipe.evaluator.target_state_reuses == 1
     fresh = Pipeline(cfg, warmup=False).register(src2, tgt)
     assert np.allclose(second.transform, fresh.transform, atol=1e-6)
     assert second.confidence == pytest.approx(fresh.confidence, abs=1e-6)
+    assert np.array_equal(second.confidences, fresh.confidences)          # every candidate, bit for bit
     # another target (or the same points in another frame) is described anew
     third = pipe.register(src2, Cloud(real_pair["tgt"], frame="other"))
-    assert not third.target_reused and pipe.target_reuses == 1
+    assert not third.target_reused and pipe.target_reuses == 1 and pipe.evaluator.target_state_reuses == 1
+    # the same target with another k: its keypoints are reused, Deep-PE's grid and encodings are not
+    pipe.config = cfg.replace(k=8)
+    fourth = pipe.register(src2, Cloud(real_pair["tgt"], frame="other"))
+    assert fourth.target_reused and pipe.evaluator.target_state_reuses == 1
+    assert np.array_equal(fourth.confidences, Pipeline(cfg.replace(k=8), warmup=False).register(
+        src2, Cloud(real_pair["tgt"], frame="other")).confidences)

@@ -298,32 +298,60 @@ class DeepPENet(nn.Module):
     # ---- once per pair ---------------------------------------------------------------------------
     @staticmethod
     def geometry(src: TwoLevel, tgt: TwoLevel, t: float, k: int, device="cpu", knn: str = "grid",
-                 vis=None, margin: float = 0.0) -> PairGeometry:
+                 vis=None, margin: float = 0.0, knn_tgt=None) -> PairGeometry:
         """Tensors and neighbour structures of a pair; independent of the poses and the parameters.
 
         ``vis`` (a ``visibility.PairVisibility``) and ``margin`` feed the visibility channel.
+        ``knn_tgt``: a neighbour structure over ``tgt``'s fine points built earlier (:meth:`fine_knn`) for
+        the same ``t``, ``k`` and device, so an unchanged target's grid is built once.
         """
         def T(a):
             return torch.as_tensor(np.asarray(a, dtype=np.float32), device=device)
 
-        def side(a: TwoLevel, b: TwoLevel) -> Side:
+        def side(a: TwoLevel, b: TwoLevel, b_knn=None) -> Side:
             return Side(cxyz=T(a.coarse_xyz), cnorm=T(a.coarse_normals), cdesc=T(a.coarse_desc),
                         fnorm=T(b.fine_normals), fdesc=T(b.fine_desc),
-                        knn=KNN[knn](T(b.fine_xyz), t, k))
+                        knn=b_knn if b_knn is not None else DeepPENet.fine_knn(b, t, k, device, knn))
 
-        return PairGeometry(s2t=side(src, tgt), t2s=side(tgt, src), t=float(t), vis=vis, margin=float(margin))
+        return PairGeometry(s2t=side(src, tgt, knn_tgt), t2s=side(tgt, src), t=float(t), vis=vis,
+                            margin=float(margin))
 
-    def _encode_side(self, s: Side) -> SideCode:
+    @staticmethod
+    def fine_knn(b: TwoLevel, t: float, k: int, device="cpu", knn: str = "grid"):
+        """The neighbour structure over a cloud's fine points that the other cloud's coarse points query."""
+        return KNN[knn](torch.as_tensor(np.asarray(b.fine_xyz, dtype=np.float32), device=device), t, k)
+
+    def encode_coarse(self, cdesc: Tensor) -> tuple:
+        """The parts of a side's code that depend only on cloud A's coarse points: (Fc, Q, −Fc sorted
+        descending per channel and its order; the last two only when gradients are off).
+        """
         a = self.arch
-        dh = a.d // a.heads
-        Fc = self.embed_coarse(s.cdesc)
-        Q = self.wq(Fc).view(-1, a.heads, dh)
+        Fc = self.embed_coarse(cdesc)
+        Q = self.wq(Fc).view(-1, a.heads, a.d // a.heads)
+        neg_sorted = neg_order = None
+        if not torch.is_grad_enabled():     # many poses: pre-sort for _isolated_max's shortcut
+            neg_sorted, neg_order = torch.sort(-Fc, dim=0, descending=True)
+        return Fc, Q, neg_sorted, neg_order
+
+    def encode_fine(self, fdesc: Tensor) -> tuple:
+        """The parts that depend only on cloud B's fine points: keys and values (K, V)."""
+        a = self.arch
         # The fine embedding is linear, so W^K·(W_f x + b_f) is applied as one folded (d × Df) map: the
         # same function, ~8x fewer multiply-adds on the 2048 fine points (the bulk of a training step).
         We, be = self.embed_fine.weight, self.embed_fine.bias
-        K = F.linear(s.fdesc, self.wk.weight @ We, self.wk.weight @ be).view(-1, a.heads, dh)
-        V = F.linear(s.fdesc, self.wv.weight @ We, self.wv.weight @ be) if a.mixer == "paa" else \
-            F.linear(s.fdesc, We, be)
+        K = F.linear(fdesc, self.wk.weight @ We, self.wk.weight @ be).view(-1, a.heads, a.d // a.heads)
+        V = F.linear(fdesc, self.wv.weight @ We, self.wv.weight @ be) if a.mixer == "paa" else \
+            F.linear(fdesc, We, be)
+        return K, V
+
+    def _encode_side(self, s: Side, coarse: Optional[tuple] = None, fine: Optional[tuple] = None) -> SideCode:
+        """``coarse`` / ``fine``: :meth:`encode_coarse` of s.cdesc and :meth:`encode_fine` of s.fdesc when
+        already made (an unchanged target's); the code is the same either way, bit for bit.
+        """
+        a = self.arch
+        dh = a.d // a.heads
+        Fc, Q, neg_sorted, neg_order = coarse if coarse is not None else self.encode_coarse(s.cdesc)
+        K, V = fine if fine is not None else self.encode_fine(s.fdesc)
         geo = self.geo_point.weight.t() if a.geo else Fc.new_zeros(3, a.d)
         # One value table per head and side: B's values, A's own features, the geo map's three rows.
         values = torch.cat([V, Fc, geo]).view(-1, a.heads, dh).transpose(0, 1).contiguous()
@@ -332,15 +360,17 @@ class DeepPENet(nn.Module):
             table = torch.einsum("ihc,jhc->ijh", Q, K).reshape(-1, a.heads) / math.sqrt(dh)
             if a.geo:
                 table += self.geo_logit.bias
-        neg_sorted = neg_order = None
-        if not torch.is_grad_enabled():     # many poses: pre-sort for _isolated_max's shortcut
-            neg_sorted, neg_order = torch.sort(-Fc, dim=0, descending=True)
         return SideCode(Q=Q, K=K, values=values, neg_sorted=neg_sorted, neg_order=neg_order, neg=-Fc,
                         table=table)
 
-    def encode(self, geom: PairGeometry):
-        """Embeddings and projections of a pair (with the logit table when gradients are off)."""
-        return self._encode_side(geom.s2t), self._encode_side(geom.t2s)
+    def encode(self, geom: PairGeometry, target_parts: Optional[tuple] = None):
+        """Embeddings and projections of a pair (with the logit table when gradients are off).
+
+        ``target_parts``: (:meth:`encode_fine` of the target's fine points, :meth:`encode_coarse` of its
+        coarse points), kept from an earlier pair with the same target.
+        """
+        fine_t, coarse_t = target_parts if target_parts is not None else (None, None)
+        return self._encode_side(geom.s2t, fine=fine_t), self._encode_side(geom.t2s, coarse=coarse_t)
 
     # ---- per pose ----------------------------------------------------------------------------------
     def _side(self, s: Side, code: SideCode, X: Tensor, N: Tensor, t: float) -> Tensor:

@@ -79,6 +79,7 @@ class DeepPEEvaluator(Evaluator):
         self._token = next(_TOKENS)     # cache key of this model's per-pair encodings
         self._no_pool()
         self.last_workers = 1           # threads the last score() used (diagnostics, tests)
+        self.target_state_reuses = 0    # pairs whose target grid and encodings came from an earlier pair
 
     def _no_pool(self) -> None:
         self._pool: ThreadPoolExecutor | None = None
@@ -174,14 +175,41 @@ class DeepPEEvaluator(Evaluator):
             vis = visibility.from_config(ctx, ctx.config, window=self.arch.vis_window)
             margin = self.arch.vis_margin_factor * ctx.config.voxel_size
         with torch.no_grad(), _threads(self.threads, self.device):
+            knn_tgt, parts = self._target_state(ctx, tgt)
             geom = self.model.geometry(src, tgt, ctx.config.t, ctx.config.k, self.device,  # k, t: tunable
-                                       vis=vis, margin=margin)
-            code = self.model.encode(geom)
+                                       vis=vis, margin=margin, knn_tgt=knn_tgt)
+            if parts is None:
+                parts = (self.model.encode_fine(geom.s2t.fdesc), self.model.encode_coarse(geom.t2s.cdesc))
+                self._remember_target(ctx, tgt, geom.s2t.knn, parts)
+            code = self.model.encode(geom, target_parts=parts)
         ctx.cache[key] = (geom, code)
         if timings is not None:
             timings["extract"] = (t1 - t0) * 1e3
             timings["encode"] = (time.perf_counter() - t1) * 1e3
         return ctx.cache[key]
+
+    def _target_key(self, ctx) -> tuple:
+        cfg = ctx.config
+        return ("deep_pe/target", self._token, float(cfg.t), int(cfg.k), str(self.device))
+
+    def _target_state(self, ctx, tgt):
+        """The target's neighbour grid and its pose-independent encodings from an earlier pair with the
+        same target Features (a keyframe, a latched map), or (None, None).
+
+        Kept in the target's ``memo`` next to its two-level features, and only for that very ``tgt``
+        object, so a changed target, ``t``, ``k``, device or model never sees another's state.
+        """
+        memo = getattr(ctx.target, "memo", None)
+        hit = None if memo is None else memo.get(self._target_key(ctx))
+        if hit is None or hit[0] is not tgt:
+            return None, None
+        self.target_state_reuses += 1
+        return hit[1], hit[2]
+
+    def _remember_target(self, ctx, tgt, knn, parts) -> None:
+        memo = getattr(ctx.target, "memo", None)
+        if memo is not None:
+            memo[self._target_key(ctx)] = (tgt, knn, parts)
 
     def score(self, candidates: Candidates, ctx) -> Scores:
         if len(candidates) == 0:
