@@ -85,6 +85,7 @@ def main(argv=None) -> int:
                     help="which correspondences are kept above N (see matching.match)")
     ap.add_argument("--seeds", type=int, help="SC2-PCR seeds per pair, fixed at every N (default: the preset's "
                     "seed ratio, 0.2 N)")
+    ap.add_argument("--delta", type=float, help="shortlist share δ (default: the preset's)")
     args = ap.parse_args(argv)
     warnings.simplefilter("ignore")
     budgets = [int(x) for x in args.n.split(",")]
@@ -104,6 +105,8 @@ def main(argv=None) -> int:
                 base = base.replace(fpfh_radius_factor=args.fpfh_radius_factor)
             if args.max_keypoints is not None:
                 base = base.replace(max_keypoints=args.max_keypoints)
+            if args.delta:
+                base = base.replace(delta=args.delta)
             fs = feat.from_config(p["src"], base, None, "source")
             ft = feat.from_config(p["tgt"], base, None, "target")
             b = overlap_bin(p["overlap"])
@@ -131,6 +134,8 @@ def main(argv=None) -> int:
             variant = f"{n} {args.selection} r{base.fpfh_radius_factor:g} kp{base.max_keypoints or 'all'}"
             if args.seeds:
                 variant += f" S{args.seeds}"
+            if args.delta:
+                variant += f" δ{args.delta:g}"
             print(f"| {Path(d).parent.name}/{Path(d).name} | {b} | {len(a)} | {variant} | {100 * a[:, 0].mean():.1f} | "
                   + " | ".join(f"{100 * a[:, 1 + i].mean():.1f}" for i in range(len(SCORES)))
                   + f" | {np.median(a[:, -2]):.0f} | {np.median(a[:, -1]):.0f} |")
