@@ -205,9 +205,15 @@ def sensor_from_dict(d: Optional[dict]) -> Optional[SensorModel]:
 
 
 def _t(a, dtype=None) -> torch.Tensor:
+    """A tensor of ``a``; a read-only array (a cached keypoint cloud) is copied, since torch cannot share
+    read-only memory and warns about it (once per process, in the middle of a node's log).
+    """
     import torch
 
-    return torch.as_tensor(np.asarray(a), dtype=torch.float32 if dtype is None else dtype)
+    arr = np.asarray(a)
+    if not arr.flags.writeable:
+        arr = arr.copy()
+    return torch.as_tensor(arr, dtype=torch.float32 if dtype is None else dtype)
 
 
 def project(sensor: SensorModel, xyz: np.ndarray):

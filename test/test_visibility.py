@@ -233,3 +233,19 @@ def test_pair_files_sensor_dicts_load():
     assert (cam.width, cam.height) == (160, 120) and cam.max_range == 4.5
     lidar = vis.sensor_from_dict(SpinningLidar().sensor_dict())
     assert (lidar.rows, lidar.cols, lidar.v_min_deg) == (64, 1029, -24.9)
+
+
+def test_read_only_arrays_become_tensors_without_a_warning():
+    import warnings
+
+    from deep_pe_ros.visibility import _t
+
+    a = np.arange(6, dtype=np.float64).reshape(2, 3)
+    a.setflags(write=False)
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        t = _t(a)
+    assert t.tolist() == a.astype(np.float32).tolist()
+    # deterministic whatever warned before in this process: the tensor never aliases read-only memory
+    t64 = _t(a, torch.float64)
+    assert not np.shares_memory(t64.numpy(), a)
