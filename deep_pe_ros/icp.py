@@ -59,7 +59,8 @@ def refine(T0: np.ndarray, source: Features, target: Features, distance: float, 
         result = reg.registration_icp(cloud(source), cloud(target), float(distance), T0,
                                       reg.TransformationEstimationPointToPlane(),
                                       reg.ICPConvergenceCriteria(max_iteration=int(iters)))
-    T = np.asarray(result.transformation, dtype=np.float64)
+    # A copy: Open3D's matrix comes back read-only, and the pose becomes Result.transform.
+    T = np.array(result.transformation, dtype=np.float64)
     if not np.isfinite(T).all() or len(result.correspondence_set) < 3:
         return T0
     return T

@@ -90,6 +90,11 @@ class Calibration:
     accuracy: np.ndarray       # (bins,) observed success rate per bin (NaN where empty)
 
 
+def _bin_index(conf: np.ndarray, bins: int) -> np.ndarray:
+    """Equal-width bin of each confidence in [0, 1]: [b/bins, (b+1)/bins), the last bin including 1."""
+    return np.minimum(np.floor(conf * bins).astype(np.int64), bins - 1)
+
+
 def expected_calibration_error(confidence: np.ndarray, correct: np.ndarray, bins: int = 10) -> Calibration:
     """Expected calibration error over ``bins`` equal-width confidence bins on [0, 1].
 
@@ -104,7 +109,7 @@ def expected_calibration_error(confidence: np.ndarray, correct: np.ndarray, bins
         raise ValueError("bins must be at least 1")
     keep = np.isfinite(conf)
     conf, ok = np.clip(conf[keep], 0.0, 1.0), ok[keep]
-    idx = np.minimum(np.floor(conf * bins).astype(np.int64), bins - 1)
+    idx = _bin_index(conf, bins)
     count = np.bincount(idx, minlength=bins).astype(np.int64)
     with np.errstate(invalid="ignore", divide="ignore"):
         mean_conf = np.bincount(idx, weights=conf, minlength=bins) / count
@@ -137,7 +142,7 @@ def ece_if_calibrated(confidence: np.ndarray, observed_ece: float, bins: int = 1
     conf = np.clip(conf[np.isfinite(conf)], 0.0, 1.0)
     if conf.size == 0 or not np.isfinite(observed_ece):
         return EceIfCalibrated(float("nan"), float("nan"), float("nan"))
-    idx = np.minimum(np.floor(conf * bins).astype(np.int64), bins - 1)
+    idx = _bin_index(conf, bins)
     onehot = np.zeros((conf.size, bins))
     onehot[np.arange(conf.size), idx] = 1.0
     y = np.random.default_rng(seed).random((draws, conf.size)) < conf

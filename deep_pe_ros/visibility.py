@@ -205,8 +205,8 @@ def sensor_from_dict(d: Optional[dict]) -> Optional[SensorModel]:
 
 
 def _t(a, dtype=None) -> torch.Tensor:
-    """A tensor of ``a``; a read-only array (a cached keypoint cloud) is copied, since torch cannot share
-    read-only memory and warns about it (once per process, in the middle of a node's log).
+    """A tensor of ``a``; a read-only array (a caller's ``np.frombuffer`` data, an Open3D matrix) is
+    copied, since torch cannot share read-only memory and warns about it (once per process, mid-log).
     """
     import torch
 

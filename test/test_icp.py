@@ -93,3 +93,11 @@ def test_icp_parameters_are_validated():
         preset("indoor", icp_factor=0.0)
     assert preset("indoor").icp_distance == pytest.approx(0.05)
     assert preset("outdoor", icp_distance_m=0.5).icp_distance == 0.5
+
+
+def test_icp_returns_a_pose_the_caller_owns(keypoints):
+    """Open3D hands its matrix back read-only; the published pose must be an ordinary array."""
+    cfg, src, tgt, T_gt = keypoints
+    T0 = make_T(rotation_about(np.array([1.0, 0.0, 0.0]), np.radians(1.0)), np.array([0.01, 0.0, 0.0])) @ T_gt
+    T = icp.refine(T0, src, tgt, cfg.icp_distance, cfg.icp_iters)
+    assert not np.array_equal(T, T0) and T.flags.writeable and T.flags.owndata

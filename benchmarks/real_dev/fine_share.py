@@ -19,11 +19,11 @@ from collections import defaultdict
 from fnmatch import fnmatch
 
 import numpy as np
-from final_icp import answer_without_icp, icp, pair_paths_of  # this folder (run as a script)
+from final_icp import answer_without_icp, pair_paths_of  # this folder (run as a script)
 from scipy.spatial import cKDTree
 from tqdm import tqdm
 
-from deep_pe_ros import sc2pcr
+from deep_pe_ros import icp, sc2pcr
 from deep_pe_ros.bench.report import overlap_bin
 from deep_pe_ros.metrics import is_success
 
@@ -47,7 +47,7 @@ def cues_of(path, evs: dict, top: int, max_points: int) -> dict:
     for j in order[:top]:
         T0 = sc2pcr.refine(prep.candidates.T[int(sl[j])], prep.ctx.corr.P, prep.ctx.corr.Q,
                            cfg.refine_threshold, cfg.refine_iters)
-        T = icp(src, tgt, T0, "plane", v, cfg.icp_iters or 20)
+        T = icp.refine_pair(T0, prep.ctx, cfg)
         d, _ = full.query(S @ T[:3, :3].T + T[:3, 3], distance_upper_bound=3 * v)
         dk, _ = keys.query(src.xyz.astype(np.float64) @ T[:3, :3].T + T[:3, 3], distance_upper_bound=3 * v)
         c = {"conf": float(res.confidences[j]), "ok": bool(is_success(T, pair["T"], kind, voxel=pair["voxel"]))}

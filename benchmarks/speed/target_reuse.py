@@ -2,7 +2,8 @@
 
 One pipeline (defaults) registers the real 3DMatch pair's source against the same target again and
 again, alternating between the shipped path (the target's neighbour grid and encodings kept from the
-first pair) and the same path with that reuse switched off; both reuse the target's keypoints and FPFH.
+previous pair) and the same path with those memo entries dropped first; both reuse the target's
+keypoints, FPFH and two-level features.
 Alternating in one process keeps this noisy VM's swings out of the comparison. Prints the median of
 each Deep-PE stage and checks that both paths give the same confidences:
 
@@ -32,18 +33,18 @@ def main(argv=None) -> int:
     pair = load_pair(args.pair)
     pipe = Pipeline(preset("indoor"))
     tgt = Cloud(pair["tgt"], frame="map")
-    ev = pipe.evaluator
-    shipped = ev._target_state
     pipe.register(pair["src"], tgt)                     # describes the target once
+    memo = pipe._target[1].memo                          # the kept target's Features memo
     rows = {"kept": [], "rebuilt": []}
     conf = {}
     for i in range(args.pairs):
         mode = "kept" if i % 2 == 0 else "rebuilt"
-        ev._target_state = shipped if mode == "kept" else (lambda ctx, t: (None, None))
+        if mode == "rebuilt":                            # forget Deep-PE's grid and encodings only
+            for k in [k for k in memo if isinstance(k, tuple) and k[0] == "deep_pe/target"]:
+                del memo[k]
         res = pipe.register(pair["src"], tgt)
         rows[mode].append(res.timings_ms)
         conf.setdefault(mode, res.confidences)
-    ev._target_state = shipped
     same = np.array_equal(conf["kept"], conf["rebuilt"])
     keys = ["evaluation.extract", "evaluation.encode", "evaluation.score", "evaluation", "total"]
     print("| target-side Deep-PE state | pairs | " + " | ".join(keys) + " |")

@@ -168,7 +168,8 @@ def failure_detection(recs: List[dict], method: str, lam: Optional[float], lam_d
     def share(mask):
         return (int(flag[mask].sum()), int(mask.sum()), float(flag[mask].mean()) if mask.any() else float("nan"))
 
-    out = {"pairs": len(recs), "rescued": int((succ & ~np.array([r["oracle"] for r in recs], bool)).sum())}
+    # correct answers without a correct candidate: no-candidate pairs that are not failure scenes
+    out = {"pairs": len(recs), "rescued": sum(not r["oracle"] for r in recs) - int(fail_scene.sum())}
     for key, mask in (("failure_scenes", fail_scene), ("wrong", ~succ), ("correct", succ)):
         k, n, f = share(mask)
         out[key] = n

@@ -363,13 +363,18 @@ class DeepPENet(nn.Module):
         return SideCode(Q=Q, K=K, values=values, neg_sorted=neg_sorted, neg_order=neg_order, neg=-Fc,
                         table=table)
 
+    def target_parts(self, geom: PairGeometry) -> tuple:
+        """The target-only parts of a pair's code: :meth:`encode_fine` of its fine points (the source side
+        queries them) and :meth:`encode_coarse` of its coarse points (the target side's queries).
+        """
+        return self.encode_fine(geom.s2t.fdesc), self.encode_coarse(geom.t2s.cdesc)
+
     def encode(self, geom: PairGeometry, target_parts: Optional[tuple] = None):
         """Embeddings and projections of a pair (with the logit table when gradients are off).
 
-        ``target_parts``: (:meth:`encode_fine` of the target's fine points, :meth:`encode_coarse` of its
-        coarse points), kept from an earlier pair with the same target.
+        ``target_parts``: :meth:`target_parts` kept from an earlier pair with the same target.
         """
-        fine_t, coarse_t = target_parts if target_parts is not None else (None, None)
+        fine_t, coarse_t = target_parts if target_parts is not None else self.target_parts(geom)
         return self._encode_side(geom.s2t, fine=fine_t), self._encode_side(geom.t2s, coarse=coarse_t)
 
     # ---- per pose ----------------------------------------------------------------------------------

@@ -175,12 +175,18 @@ class DeepPEEvaluator(Evaluator):
             vis = visibility.from_config(ctx, ctx.config, window=self.arch.vis_window)
             margin = self.arch.vis_margin_factor * ctx.config.voxel_size
         with torch.no_grad(), _threads(self.threads, self.device):
-            knn_tgt, parts = self._target_state(ctx, tgt)
+            memo, mkey = ctx.target.memo, self._target_key(ctx)
+            hit = memo.get(mkey)
+            if hit is not None and hit[0] is tgt:       # the very target object of an earlier pair
+                knn_tgt, parts = hit[1], hit[2]
+                self.target_state_reuses += 1
+            else:
+                knn_tgt = parts = None
             geom = self.model.geometry(src, tgt, ctx.config.t, ctx.config.k, self.device,  # k, t: tunable
                                        vis=vis, margin=margin, knn_tgt=knn_tgt)
             if parts is None:
-                parts = (self.model.encode_fine(geom.s2t.fdesc), self.model.encode_coarse(geom.t2s.cdesc))
-                self._remember_target(ctx, tgt, geom.s2t.knn, parts)
+                parts = self.model.target_parts(geom)
+                memo[mkey] = (tgt, geom.s2t.knn, parts)
             code = self.model.encode(geom, target_parts=parts)
         ctx.cache[key] = (geom, code)
         if timings is not None:
@@ -189,27 +195,13 @@ class DeepPEEvaluator(Evaluator):
         return ctx.cache[key]
 
     def _target_key(self, ctx) -> tuple:
+        """Memo key of the target's neighbour grid and encodings (kept in the target Features' ``memo``
+        beside its two-level features, for a keyframe or latched map): this model, t, k and device, so a
+        changed parameter never sees another's state; the entry also names the two-level target it was
+        built from, and is used only for that very object.
+        """
         cfg = ctx.config
         return ("deep_pe/target", self._token, float(cfg.t), int(cfg.k), str(self.device))
-
-    def _target_state(self, ctx, tgt):
-        """The target's neighbour grid and its pose-independent encodings from an earlier pair with the
-        same target Features (a keyframe, a latched map), or (None, None).
-
-        Kept in the target's ``memo`` next to its two-level features, and only for that very ``tgt``
-        object, so a changed target, ``t``, ``k``, device or model never sees another's state.
-        """
-        memo = getattr(ctx.target, "memo", None)
-        hit = None if memo is None else memo.get(self._target_key(ctx))
-        if hit is None or hit[0] is not tgt:
-            return None, None
-        self.target_state_reuses += 1
-        return hit[1], hit[2]
-
-    def _remember_target(self, ctx, tgt, knn, parts) -> None:
-        memo = getattr(ctx.target, "memo", None)
-        if memo is not None:
-            memo[self._target_key(ctx)] = (tgt, knn, parts)
 
     def score(self, candidates: Candidates, ctx) -> Scores:
         if len(candidates) == 0:
