@@ -427,6 +427,29 @@ def test_evaluator_scores_candidates_and_reports_bad_weights(pair_ctx, tmp_path)
         DeepPEEvaluator(cfg.replace(weights=str(tmp_path / "nope.pt")))
 
 
+def test_swapping_source_and_target_leaves_the_network_confidence_unchanged(pair_ctx):
+    """Pose-aware attention runs both ways (source under H, target under H^-1) and pools both, so scoring
+    (target, source, H^-1) must give the (source, target, H) confidence: a loop closure verified as A->B
+    or as B->A gets the same network confidence. Shipped weights, no trust head.
+    """
+    from deep_pe_ros.evaluators import PairContext
+    from deep_pe_ros.model.evaluator import DeepPEEvaluator
+    from deep_pe_ros.structures import Correspondences
+
+    cfg = pair_ctx.config.replace(calibration="none", device="cpu")
+    ev = DeepPEEvaluator(cfg)
+    rng = np.random.default_rng(11)
+    R, t = near_poses(rng, 24, deg=40, trans=0.5)
+    cands = Candidates(R=R, t=t, seeds=np.arange(24))
+    c = pair_ctx.corr
+    swapped = PairContext(source=pair_ctx.target, target=pair_ctx.source, config=cfg,
+                          corr=Correspondences(src_idx=c.tgt_idx, tgt_idx=c.src_idx, P=c.Q, Q=c.P, fdist=c.fdist))
+    forward = ev.score(cands, pair_ctx).confidence
+    backward = ev.score(Candidates.from_transforms(np.linalg.inv(cands.T)), swapped).confidence
+    assert forward.std() > 0.01                      # the poses are told apart, so equality means something
+    np.testing.assert_allclose(backward, forward, atol=1e-5)
+
+
 def test_threaded_scoring_gives_exactly_the_serial_scores(pair_ctx, tmp_path):
     """deep_pe_workers hands runs of the scoring chunks to threads: a speed-up that must not move a
     single bit of any confidence.
