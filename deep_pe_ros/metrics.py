@@ -150,3 +150,37 @@ def ece_if_calibrated(confidence: np.ndarray, observed_ece: float, bins: int = 1
     ece = np.abs((y - conf) @ onehot).sum(axis=1) / conf.size
     return EceIfCalibrated(median=float(np.median(ece)), p90=float(np.quantile(ece, 0.9)),
                            p_value=float(np.mean(ece >= observed_ece - 1e-12)))
+
+
+@dataclass(frozen=True)
+class FalseAlarmsIfCalibrated:
+    """The share of correct answers a flag rule would catch if the confidences were the true odds."""
+
+    expected: float            # Σ_flagged c / Σ c: expected correct answers flagged over expected correct
+    median: float              # median of that share over the draws
+    p90: float                 # 90th percentile
+    p_value: float             # share of draws whose false-alarm share is at least the observed one
+
+
+def false_alarms_if_calibrated(confidence: np.ndarray, flagged: np.ndarray, observed: float, draws: int = 4000,
+                               seed: int = 0) -> FalseAlarmsIfCalibrated:
+    """False alarms that calibration itself implies: why a calibrated confidence still flags correct poses.
+
+    A pose given confidence 0.3 is correct three times in ten when the confidence is calibrated, so
+    "confidence < λ" flags some correct answers however good the calibration is; only a confidence that
+    separates better (more answers near 0 or 1) flags fewer. Outcomes are drawn as Bernoulli(confidence),
+    seeded, and the false-alarm share (flagged correct / correct) is taken per draw; a small ``p_value``
+    says the observed share is more than calibration predicts.
+    """
+    conf = np.asarray(confidence, dtype=np.float64).ravel()
+    flag = np.asarray(flagged, dtype=bool).ravel()
+    keep = np.isfinite(conf)
+    conf, flag = np.clip(conf[keep], 0.0, 1.0), flag[keep]
+    if conf.size == 0 or conf.sum() <= 0 or not np.isfinite(observed):
+        return FalseAlarmsIfCalibrated(float("nan"), float("nan"), float("nan"), float("nan"))
+    y = np.random.default_rng(seed).random((draws, conf.size)) < conf
+    n_ok = y.sum(axis=1)
+    share = np.where(n_ok > 0, (y & flag).sum(axis=1) / np.maximum(n_ok, 1), 0.0)
+    return FalseAlarmsIfCalibrated(expected=float(conf[flag].sum() / conf.sum()), median=float(np.median(share)),
+                                   p90=float(np.quantile(share, 0.9)),
+                                   p_value=float(np.mean(share >= observed - 1e-12)))

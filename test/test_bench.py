@@ -169,8 +169,11 @@ def test_failure_detection_figures(tmp_path):
     md = write_report(recs, _opts(tmp_path), tmp_path, machine="test", wall_s=0.0)
     assert "## Failure detection: confidence and gates" in md
     assert "### At the run's default λ = 0.5" in md
-    assert "| dev | deep_pe | confidence < 0.5 or gate | 100.0 % (2/2) | 66.7 % (2/3) | 50.0 % (1/2) | 0 |" in md
-    assert "| dev | cc | failed flag (no confidence, any λ) | 50.0 % (1/2) | 66.7 % (2/3) | 50.0 % (1/2) | 0 |" in md
+    # if calibrated: flagged A (0.2), B (gate, 0.8), D (0.4) hold 1.4 of the 2.9 expected correct answers
+    assert ("| dev | deep_pe | confidence < 0.5 or gate | 100.0 % (2/2) | 66.7 % (2/3) | 50.0 % (1/2) | "
+            "48.3 %; 50.0 / 66.7 %; 0.64 | 0 |") in md
+    assert ("| dev | cc | failed flag (no confidence, any λ) | 50.0 % (1/2) | 66.7 % (2/3) | 50.0 % (1/2) | "
+            "– | 0 |") in md
     assert "| deep_pe | dev | 2 / 3 / 2 | 50 / 33 / 0 | 100 / 67 / 50 | 100 / 100 / 50 |" in md
     assert "### Evaluators without a confidence (failed flag, independent of λ)" in md
     rows = list(csv.DictReader((tmp_path / "failure_detection.csv").open()))
@@ -178,6 +181,8 @@ def test_failure_detection_figures(tmp_path):
     assert set(dp) == {"0.1", "0.5", "0.7"}
     assert float(dp["0.7"]["wrong_flagged_rate"]) == 1.0
     assert float(dp["0.5"]["correct_flagged_rate"]) == 0.5
+    assert float(dp["0.5"]["false_alarms_if_calibrated_expected"]) == pytest.approx(1.4 / 2.9)
+    assert float(dp["0.1"]["false_alarms_if_calibrated_expected"]) == pytest.approx(0.8 / 2.9)     # B's gate only
     cc = [r for r in rows if r["method"] == "cc" and r["group"] == "dev"]
     assert len(cc) == 1 and cc[0]["lambda"] == "" and float(cc[0]["failure_scenes_flagged_rate"]) == 0.5
 
@@ -309,7 +314,9 @@ def test_a_pair_that_the_final_icp_registers_without_a_correct_candidate_is_a_co
     assert failure_scenes(recs, np.array([False, False, False, True, True, True])).tolist() == \
         [True, True, False, False, False, False]
     md = write_report(recs, _opts(tmp_path), tmp_path, machine="test", wall_s=0.0)
-    assert "| dev | deep_pe | confidence < 0.5 or gate | 100.0 % (2/2) | 66.7 % (2/3) | 33.3 % (1/3) | 1 |" in md
+    row = next(line for line in md.splitlines() if line.startswith("| dev | deep_pe | confidence < 0.5 or gate |"))
+    assert row.startswith("| dev | deep_pe | confidence < 0.5 or gate | 100.0 % (2/2) | 66.7 % (2/3) | 33.3 % (1/3) | ")
+    assert row.endswith(" | 1 |")                    # the rescued pair, after the false alarms if calibrated
     fs = [r for r in csv.DictReader((tmp_path / "fsrr.csv").open())
           if r["method"] == "deep_pe" and r["group"] == "dev" and r["lambda"] == "0.5"]
     assert fs[0]["failure_scenes"] == "2" and float(fs[0]["fsrr"]) == 0.5     # B is flagged by its gate only

@@ -78,6 +78,29 @@ def test_ece_if_calibrated_is_zero_for_certain_confidences_and_flags_a_miscalibr
     assert obs == pytest.approx(0.9) and null.p90 < 0.1 and null.p_value == 0.0
 
 
+def test_false_alarms_if_calibrated_hand_computed_and_flags_confidently_wrong_flags():
+    # certain outcomes: flagged answers at 0 are never correct, so no false alarm can occur
+    fa = metrics.false_alarms_if_calibrated([0.0, 1.0, 1.0], [True, False, False], 0.0)
+    assert fa.expected == 0.0 and fa.median == 0.0 and fa.p90 == 0.0 and fa.p_value == 1.0
+    # expected share = sum of the flagged confidences over the sum of all: (0.3 + 0.4) / (0.3 + 0.4 + 0.9 * 8)
+    conf = np.array([0.3, 0.4] + [0.9] * 8)
+    flag = conf < 0.5
+    fa = metrics.false_alarms_if_calibrated(conf, flag, 0.0, draws=2000, seed=1)
+    assert fa.expected == pytest.approx(0.7 / 7.9)
+    assert 0.0 <= fa.median <= fa.p90 <= 1.0 and fa.p_value == 1.0
+    assert fa == metrics.false_alarms_if_calibrated(conf, flag, 0.0, draws=2000, seed=1)     # seeded
+    # the draws' false-alarm shares, computed one by one
+    y = np.random.default_rng(1).random((2000, conf.size)) < conf
+    direct = np.array([(r & flag).sum() / r.sum() for r in y])
+    assert fa.median == pytest.approx(float(np.median(direct)))
+    # 40 flagged answers at confidence 0.02 that were all correct: far more false alarms than calibration allows
+    conf = np.array([0.02] * 40 + [0.95] * 60)
+    observed = 40 / 100
+    fa = metrics.false_alarms_if_calibrated(conf, conf < 0.5, observed)
+    assert fa.p90 < 0.05 and fa.p_value == 0.0
+    assert np.isnan(metrics.false_alarms_if_calibrated([], [], 0.0).expected)
+
+
 def test_ece_if_calibrated_matches_the_binned_ece_of_each_draw_and_is_seeded():
     rng = np.random.default_rng(3)
     conf = rng.random(25)

@@ -9,7 +9,7 @@ from typing import Dict, List, Optional
 
 import numpy as np
 
-from ..metrics import ece_if_calibrated, expected_calibration_error, false_alarm_rate, fsrr
+from ..metrics import ece_if_calibrated, expected_calibration_error, false_alarm_rate, false_alarms_if_calibrated, fsrr
 
 IR_BUCKETS = (0.0, 0.01, 0.02, 0.05, 0.10, 0.20, 1.01)
 STAGES = ("features", "matching", "sc2pcr")
@@ -155,14 +155,7 @@ def failure_detection(recs: List[dict], method: str, lam: Optional[float], lam_d
     (false alarms) flagged.
     """
     recs = [r for r in recs if method in r["methods"]]
-    ms = [r["methods"][method] for r in recs]
-    if lam is None:
-        flag = np.array([bool(m["failed"]) for m in ms], bool)
-    else:
-        conf = np.array([np.nan if m.get("confidence") is None else m["confidence"] for m in ms], float)
-        gate = np.array([_gate(m, lam_default) for m in ms], bool)
-        flag = (conf < lam) | gate
-    succ = np.array([bool(m["success"]) for m in ms], bool)
+    _, flag, succ = flags(recs, method, lam, lam_default)
     fail_scene = failure_scenes(recs, succ)
 
     def share(mask):
@@ -178,6 +171,20 @@ def failure_detection(recs: List[dict], method: str, lam: Optional[float], lam_d
     return out
 
 
+def flags(recs: List[dict], method: str, lam: Optional[float], lam_default: float = DEFAULT_LAMBDA):
+    """(confidence, flagged, success) of ``method`` on ``recs`` (each must hold it), the rule of
+    :func:`failure_detection`; confidence is NaN where the method gives none.
+    """
+    ms = [r["methods"][method] for r in recs]
+    conf = np.array([np.nan if m.get("confidence") is None else m["confidence"] for m in ms], float)
+    if lam is None:
+        flag = np.array([bool(m["failed"]) for m in ms], bool)
+    else:
+        gate = np.array([_gate(m, lam_default) for m in ms], bool)
+        flag = (conf < lam) | gate
+    return conf, flag, np.array([bool(m["success"]) for m in ms], bool)
+
+
 def failure_scenes(recs: List[dict], success: np.ndarray) -> np.ndarray:
     """Pairs whose candidates hold no correct pose *and* whose answer is wrong.
 
@@ -186,6 +193,23 @@ def failure_scenes(recs: List[dict], success: np.ndarray) -> np.ndarray:
     a correct answer, and flagging it would be a false alarm, so it is counted there, not here.
     """
     return np.array([not r["oracle"] for r in recs], bool) & ~np.asarray(success, bool)
+
+
+def _fa_if_calibrated(recs: List[dict], method: str, lam: float, lam_default: float, d: dict):
+    conf, flag, _ = flags(recs, method, lam, lam_default)
+    return false_alarms_if_calibrated(conf, flag, d["correct_flagged_rate"])
+
+
+def _fa_fields(fa) -> dict:
+    keys = ("expected", "median", "p90", "p_value")
+    return {f"false_alarms_if_calibrated_{k}": (float("nan") if fa is None else getattr(fa, k)) for k in keys}
+
+
+def _fa_cell(fa) -> str:
+    if not np.isfinite(fa.expected):
+        return "–"
+    return (f"{_fmt(100 * fa.expected, 1)} %; {_fmt(100 * fa.median, 1)} / {_fmt(100 * fa.p90, 1)} %; "
+            f"{_fmt(fa.p_value, 2)}")
 
 
 def _share_cell(d, key, nd=0, counts=False):
@@ -410,24 +434,27 @@ def _failure_detection_section(groups, evaluators, conf_methods, lambdas, lam_de
             if not any(m in r["methods"] for r in recs):
                 continue
             if m in conf_methods:
+                mine = [r for r in recs if m in r["methods"]]
                 ds = [failure_detection(recs, m, lam, lam_default) for lam in lambdas]
                 for lam, d in zip(lambdas, ds):
                     csv_rows.append({"group": g, "method": m, "lambda": lam, "rule": "confidence < lambda or gate",
-                                     **d})
+                                     **d, **_fa_fields(_fa_if_calibrated(mine, m, lam, lam_default, d))})
                 d0 = ds[0]
                 sweep.append([m, g, f"{d0['failure_scenes']} / {d0['wrong']} / {d0['correct']}"] +
                              [" / ".join(_share_cell(d, k) for k in ("failure_scenes", "wrong", "correct"))
                               for d in ds])
                 dh = failure_detection(recs, m, lam_default, lam_default)
+                fa = _fa_if_calibrated(mine, m, lam_default, lam_default, dh)
                 head.append([g, m, f"confidence < {lam_default:g} or gate"] +
                             [_share_cell(dh, k, 1, True) for k in ("failure_scenes", "wrong", "correct")]
-                            + [str(dh["rescued"])])
+                            + [_fa_cell(fa), str(dh["rescued"])])
             else:
                 d = failure_detection(recs, m, None, lam_default)
-                csv_rows.append({"group": g, "method": m, "lambda": "", "rule": "failed flag (no confidence)", **d})
+                csv_rows.append({"group": g, "method": m, "lambda": "", "rule": "failed flag (no confidence)", **d,
+                                 **_fa_fields(None)})
                 cells = [_share_cell(d, k, 1, True) for k in ("failure_scenes", "wrong", "correct")]
                 plain.append([m, g, f"{d['failure_scenes']} / {d['wrong']} / {d['correct']}"] + cells)
-                head.append([g, m, "failed flag (no confidence, any λ)"] + cells + [str(d["rescued"])])
+                head.append([g, m, "failed flag (no confidence, any λ)"] + cells + ["–", str(d["rescued"])])
     md += ["## Failure detection: confidence and gates", "",
            "Three shares per evaluator and group: failure scenes flagged (no correct candidate among all "
            "candidates, and the refined answer wrong too: a pair that the final ICP registers although no "
@@ -439,8 +466,15 @@ def _failure_detection_section(groups, evaluators, conf_methods, lambdas, lam_de
            "",
            f"### At the run's default λ = {lam_default:g}", "",
            _table(["group", "method", "flagged by", "failure scenes flagged", "wrong answers flagged",
-                   "correct answers flagged (false alarms)", "correct answers without a correct candidate"],
-                  head), ""]
+                   "correct answers flagged (false alarms)",
+                   "false alarms if calibrated (expected; median / 90 %; p)",
+                   "correct answers without a correct candidate"], head), "",
+           "False alarms if calibrated: the share of correct answers the same flags would catch if every "
+           "confidence were the true success probability (expected = Σ confidence of the flagged answers / "
+           "Σ confidence; median and 90th percentile over 4000 seeded Bernoulli draws of the outcomes; p = the "
+           "share of draws at least as high as the observed share). A calibrated confidence of 0.3 is right "
+           "three times in ten, so this is the false-alarm rate that calibration alone cannot remove; only a "
+           "confidence that separates better lowers it.", ""]
     if sweep:
         md += ["### Evaluators with a confidence, vs λ", "",
                "Each cell: failure scenes / wrong answers / correct answers flagged (%).", "",
