@@ -12,6 +12,7 @@ import json
 import os
 import shlex
 import sys
+import warnings
 from dataclasses import dataclass
 from pathlib import Path
 from typing import List, Optional
@@ -62,10 +63,14 @@ def load_matrix(path: str) -> np.ndarray:
     if not p.exists():
         raise CliError(f"{p}: no such file")
     try:
-        M = np.load(p, allow_pickle=False) if p.suffix.lower() == ".npy" else np.loadtxt(p, ndmin=2)
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore")      # numpy warns on an empty file; say it once, below
+            M = np.load(p, allow_pickle=False) if p.suffix.lower() == ".npy" else np.loadtxt(p, ndmin=2)
     except Exception as exc:
         raise CliError(f"{p}: cannot read a 4x4 matrix ({type(exc).__name__}: {exc})") from None
     M = np.asarray(M, dtype=np.float64)
+    if M.size == 0:
+        raise CliError(f"{p}: empty, expected a 4x4 matrix")
     if M.shape != (4, 4):
         raise CliError(f"{p}: expected a 4x4 matrix, got shape {M.shape}")
     if not np.isfinite(M).all():

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import warnings
 from pathlib import Path
 from typing import Optional, Tuple
 
@@ -104,7 +105,11 @@ def load(path: str | Path, frame: str = "", key: Optional[str] = None) -> Cloud:
                 raise CloudError(f"{p}: KITTI .bin size {raw.size * 4} B is not a multiple of 16 (x y z i float32)")
             pts = raw.reshape(-1, 4)
         elif suffix in (".txt", ".xyz"):
-            pts = np.loadtxt(p, ndmin=2)
+            with warnings.catch_warnings():
+                warnings.simplefilter("ignore")          # numpy warns on an empty file; say it once, below
+                pts = np.loadtxt(p, ndmin=2)
+            if pts.size == 0:
+                raise CloudError(f"{p}: no points (empty text file)")
         else:
             raise CloudError(f"{p}: unknown point cloud format {suffix or '(none)'} (use {', '.join(SUFFIXES)})")
     except CloudError:

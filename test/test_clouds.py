@@ -1,3 +1,5 @@
+import warnings
+
 import numpy as np
 import pytest
 
@@ -49,13 +51,18 @@ def test_npz_key_selection(tmp_path):
     ("bad.npy", b"not numpy at all", "cannot read"),
     ("empty.ply", b"", "no points"),
     ("short.bin", b"\x00" * 12, "multiple of 16"),
+    ("empty.txt", b"", "no points"),
+    ("comments.xyz", b"# x y z\n", "no points"),
 ])
 def test_bad_files(tmp_path, name, content, match):
     path = tmp_path / name
     if content is not None:
         path.write_bytes(content)
-    with pytest.raises(CloudError, match=match):
-        clouds.load(path)
+    with warnings.catch_warnings(record=True) as seen:      # the one-line error is all the user sees
+        warnings.simplefilter("always")
+        with pytest.raises(CloudError, match=match):
+            clouds.load(path)
+    assert not seen, [str(w.message) for w in seen]
 
 
 def test_clean_rejects_empty_and_bad_shapes():

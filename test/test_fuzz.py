@@ -322,6 +322,19 @@ def test_matrix_files_load_or_fail_with_cli_error(tmp_path_factory, content, suf
         assert M.shape == (4, 4) and np.isfinite(M).all()
 
 
+@pytest.mark.parametrize("content", [b"", b"# only a comment\n"])
+def test_found_empty_matrix_file_is_one_line_error_without_a_warning(tmp_path, content):
+    """Found in CI's warnings summary: numpy's "input contained no data" UserWarning escaped before the error."""
+    path = tmp_path / "T.txt"
+    path.write_bytes(content)
+    with warnings.catch_warnings(record=True) as seen:
+        warnings.simplefilter("always")
+        with pytest.raises(CliError, match="empty, expected a 4x4 matrix") as exc:
+            load_matrix(str(path))
+    assert "\n" not in str(exc.value)
+    assert not seen, [str(w.message) for w in seen]
+
+
 @pytest.mark.parametrize("content,match", [(b"1 1 1e308\n0 0 0\n", None), (b"1e39 0 0\n", "no finite points")])
 def test_found_values_beyond_float32_are_not_finite_points(tmp_path, content, match):
     """Found by the fuzzer: 1e308 passed the float64 finiteness check and became inf in the float32 cloud."""
