@@ -12,7 +12,6 @@ import json
 import os
 import shlex
 import sys
-import warnings
 from dataclasses import dataclass
 from pathlib import Path
 from typing import List, Optional
@@ -62,10 +61,10 @@ def load_matrix(path: str) -> np.ndarray:
     p = Path(path)
     if not p.exists():
         raise CliError(f"{p}: no such file")
+    from .clouds import read_text  # numpy only: cheap, unlike the pipeline
+
     try:
-        with warnings.catch_warnings():
-            warnings.simplefilter("ignore")      # numpy warns on an empty file; say it once, below
-            M = np.load(p, allow_pickle=False) if p.suffix.lower() == ".npy" else np.loadtxt(p, ndmin=2)
+        M = np.load(p, allow_pickle=False) if p.suffix.lower() == ".npy" else read_text(p)
     except Exception as exc:
         raise CliError(f"{p}: cannot read a 4x4 matrix ({type(exc).__name__}: {exc})") from None
     M = np.asarray(M, dtype=np.float64)

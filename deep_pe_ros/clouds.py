@@ -64,6 +64,16 @@ def split_spec(path: str | Path) -> Tuple[Path, Optional[str]]:
     return p, None
 
 
+def read_text(path: str | Path) -> np.ndarray:
+    """A whitespace-separated text table as a 2-D float array, (0, ·) for an empty file.
+
+    numpy warns on an empty file; callers say so in their own one-line error, so the warning is dropped.
+    """
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        return np.loadtxt(path, ndmin=2)
+
+
 def load(path: str | Path, frame: str = "", key: Optional[str] = None) -> Cloud:
     """Load ``.ply``, ``.pcd``, ``.npy``/``.npz`` (N×3+, first three columns xyz), KITTI ``.bin`` or text.
 
@@ -105,9 +115,7 @@ def load(path: str | Path, frame: str = "", key: Optional[str] = None) -> Cloud:
                 raise CloudError(f"{p}: KITTI .bin size {raw.size * 4} B is not a multiple of 16 (x y z i float32)")
             pts = raw.reshape(-1, 4)
         elif suffix in (".txt", ".xyz"):
-            with warnings.catch_warnings():
-                warnings.simplefilter("ignore")          # numpy warns on an empty file; say it once, below
-                pts = np.loadtxt(p, ndmin=2)
+            pts = read_text(p)
             if pts.size == 0:
                 raise CloudError(f"{p}: no points (empty text file)")
         else:

@@ -30,6 +30,15 @@ class PairContext:
     target_cloud: Optional[Cloud] = None
     cache: dict = field(default_factory=dict)
 
+    def swapped(self) -> "PairContext":
+        """The same pair with source and target exchanged (poses then map as H⁻¹); the FS-TCD neighbour
+        lists, which belong to the source side, are not carried over.
+        """
+        c = self.corr
+        return PairContext(source=self.target, target=self.source, config=self.config,
+                           corr=Correspondences(src_idx=c.tgt_idx, tgt_idx=c.src_idx, P=c.Q, Q=c.P, fdist=c.fdist),
+                           source_cloud=self.target_cloud, target_cloud=self.source_cloud)
+
     def residuals(self, candidates: Candidates) -> np.ndarray:
         """S×N residual norms of the correspondences under each candidate."""
         return np.sqrt(residuals_sq(candidates.R, candidates.t, self.corr.P, self.corr.Q))

@@ -95,6 +95,13 @@ def _bin_index(conf: np.ndarray, bins: int) -> np.ndarray:
     return np.minimum(np.floor(conf * bins).astype(np.int64), bins - 1)
 
 
+def _bernoulli_draws(conf: np.ndarray, draws: int, seed: int) -> np.ndarray:
+    """(draws, n) outcomes drawn as if each confidence were the true success probability (seeded), the
+    same draws for every "if calibrated" figure of one set of confidences.
+    """
+    return np.random.default_rng(seed).random((draws, conf.size)) < conf
+
+
 def expected_calibration_error(confidence: np.ndarray, correct: np.ndarray, bins: int = 10) -> Calibration:
     """Expected calibration error over ``bins`` equal-width confidence bins on [0, 1].
 
@@ -145,7 +152,7 @@ def ece_if_calibrated(confidence: np.ndarray, observed_ece: float, bins: int = 1
     idx = _bin_index(conf, bins)
     onehot = np.zeros((conf.size, bins))
     onehot[np.arange(conf.size), idx] = 1.0
-    y = np.random.default_rng(seed).random((draws, conf.size)) < conf
+    y = _bernoulli_draws(conf, draws, seed)
     # Σ_b (n_b / n) |acc_b − conf_b| = Σ_b |Σ_{i ∈ b} (y_i − c_i)| / n
     ece = np.abs((y - conf) @ onehot).sum(axis=1) / conf.size
     return EceIfCalibrated(median=float(np.median(ece)), p90=float(np.quantile(ece, 0.9)),
@@ -178,7 +185,7 @@ def false_alarms_if_calibrated(confidence: np.ndarray, flagged: np.ndarray, obse
     conf, flag = np.clip(conf[keep], 0.0, 1.0), flag[keep]
     if conf.size == 0 or conf.sum() <= 0 or not np.isfinite(observed):
         return FalseAlarmsIfCalibrated(float("nan"), float("nan"), float("nan"), float("nan"))
-    y = np.random.default_rng(seed).random((draws, conf.size)) < conf
+    y = _bernoulli_draws(conf, draws, seed)
     n_ok = y.sum(axis=1)
     share = np.where(n_ok > 0, (y & flag).sum(axis=1) / np.maximum(n_ok, 1), 0.0)
     return FalseAlarmsIfCalibrated(expected=float(conf[flag].sum() / conf.sum()), median=float(np.median(share)),

@@ -432,18 +432,15 @@ def test_swapping_source_and_target_leaves_the_network_confidence_unchanged(pair
     (target, source, H^-1) must give the (source, target, H) confidence: a loop closure verified as A->B
     or as B->A gets the same network confidence. Shipped weights, no trust head.
     """
-    from deep_pe_ros.evaluators import PairContext
     from deep_pe_ros.model.evaluator import DeepPEEvaluator
-    from deep_pe_ros.structures import Correspondences
 
     cfg = pair_ctx.config.replace(calibration="none", device="cpu")
     ev = DeepPEEvaluator(cfg)
     rng = np.random.default_rng(11)
     R, t = near_poses(rng, 24, deg=40, trans=0.5)
     cands = Candidates(R=R, t=t, seeds=np.arange(24))
-    c = pair_ctx.corr
-    swapped = PairContext(source=pair_ctx.target, target=pair_ctx.source, config=cfg,
-                          corr=Correspondences(src_idx=c.tgt_idx, tgt_idx=c.src_idx, P=c.Q, Q=c.P, fdist=c.fdist))
+    swapped = pair_ctx.swapped()
+    assert swapped.source is pair_ctx.target and np.array_equal(swapped.corr.P, pair_ctx.corr.Q)
     forward = ev.score(cands, pair_ctx).confidence
     backward = ev.score(Candidates.from_transforms(np.linalg.inv(cands.T)), swapped).confidence
     assert forward.std() > 0.01                      # the poses are told apart, so equality means something

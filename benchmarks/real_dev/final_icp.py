@@ -53,19 +53,27 @@ def pair_paths_of(data) -> list:
     return paths
 
 
+def shipped_answer(pair: dict, evs: dict, final_icp: bool = True, **overrides):
+    """The kind and config (the shipped preset at the pair's voxel, plus ``overrides``) of a loaded pair,
+    its Prepared and the shipped Deep-PE answer; ``final_icp`` False: with ``icp_iters`` 0. ``evs`` keeps
+    one evaluator per preset across pairs.
+    """
+    kind = pair["kind"] or "indoor"
+    over = {"voxel_size": float(pair["voxel"])} if np.isfinite(pair["voxel"]) else {}
+    cfg = preset(kind, **over, **overrides)
+    ev = evs.get(cfg.preset) or evs.setdefault(cfg.preset, get_evaluator("deep_pe", cfg))
+    ev.config = cfg
+    sensor = pair.get("sensor") or None
+    prep = prepare(Cloud(pair["src"], sensor=sensor), Cloud(pair["tgt"], sensor=sensor), cfg)
+    return kind, cfg, prep, select(prep, ev, cfg if final_icp else cfg.replace(icp_iters=0))
+
+
 def answer_without_icp(path, evs: dict):
     """The pair, its kind and shipped config, its Prepared and the shipped Deep-PE answer with the final
     ICP off (``icp_iters`` 0).
     """
     pair = load_pair(path)
-    kind = pair["kind"] or "indoor"
-    over = {"voxel_size": float(pair["voxel"])} if np.isfinite(pair["voxel"]) else {}
-    cfg = preset(kind, **over)
-    ev = evs.get(cfg.preset) or evs.setdefault(cfg.preset, get_evaluator("deep_pe", cfg))
-    ev.config = cfg
-    sensor = pair.get("sensor") or None
-    prep = prepare(Cloud(pair["src"], sensor=sensor), Cloud(pair["tgt"], sensor=sensor), cfg)
-    return pair, kind, cfg, prep, select(prep, ev, cfg.replace(icp_iters=0))
+    return (pair, *shipped_answer(pair, evs, final_icp=False))
 
 
 def main(argv=None) -> int:

@@ -18,17 +18,14 @@ import argparse
 from fnmatch import fnmatch
 
 import numpy as np
-from final_icp import pair_paths_of  # this folder (run as a script)
+from final_icp import pair_paths_of, shipped_answer  # this folder (run as a script)
 from tqdm import tqdm
 
 from deep_pe_ros.bench.report import overlap_bin
-from deep_pe_ros.clouds import Cloud
-from deep_pe_ros.config import preset
 from deep_pe_ros.data import load_pair
-from deep_pe_ros.evaluators import PairContext, get_evaluator
+from deep_pe_ros.evaluators import PairContext
 from deep_pe_ros.metrics import is_success
-from deep_pe_ros.pipeline import prepare, select
-from deep_pe_ros.structures import Candidates, Correspondences
+from deep_pe_ros.structures import Candidates
 
 
 def first_correct(order_key: np.ndarray, ok: np.ndarray) -> int:
@@ -40,10 +37,7 @@ def first_correct(order_key: np.ndarray, ok: np.ndarray) -> int:
 
 def swapped_raw(ev, sub: Candidates, ctx: PairContext) -> np.ndarray:
     """The network's confidence of each candidate with the roles swapped: (target, source, H^-1)."""
-    c = ctx.corr
-    back = PairContext(source=ctx.target, target=ctx.source, config=ctx.config,
-                       corr=Correspondences(src_idx=c.tgt_idx, tgt_idx=c.src_idx, P=c.Q, Q=c.P, fdist=c.fdist))
-    return np.asarray(ev.score(Candidates.from_transforms(np.linalg.inv(sub.T)), back).raw_confidence)
+    return np.asarray(ev.score(Candidates.from_transforms(np.linalg.inv(sub.T)), ctx.swapped()).raw_confidence)
 
 
 def main(argv=None) -> int:
@@ -64,13 +58,8 @@ def main(argv=None) -> int:
         pair = load_pair(path)
         if not (args.lo <= pair["overlap"] < args.hi):
             continue
-        kind = pair["kind"] or "indoor"
-        cfg = preset(kind, voxel_size=float(pair["voxel"]), **over)
-        ev = evs.get(cfg.preset) or evs.setdefault(cfg.preset, get_evaluator("deep_pe", cfg))
-        ev.config = cfg
-        sensor = pair.get("sensor") or None
-        prep = prepare(Cloud(pair["src"], sensor=sensor), Cloud(pair["tgt"], sensor=sensor), cfg)
-        res = select(prep, ev, cfg)
+        kind, cfg, prep, res = shipped_answer(pair, evs, **over)
+        ev = evs[cfg.preset]
         answer_ok = bool(is_success(res.transform[None], pair["T"], kind, voxel=pair["voxel"])[0])
         oracle = bool(is_success(prep.candidates.T, pair["T"], kind, voxel=pair["voxel"]).any())
         sl = np.asarray(res.shortlist)

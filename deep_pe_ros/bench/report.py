@@ -156,6 +156,11 @@ def failure_detection(recs: List[dict], method: str, lam: Optional[float], lam_d
     """
     recs = [r for r in recs if method in r["methods"]]
     _, flag, succ = flags(recs, method, lam, lam_default)
+    return detection_shares(recs, flag, succ)
+
+
+def detection_shares(recs: List[dict], flag: np.ndarray, succ: np.ndarray) -> dict:
+    """The dict of :func:`failure_detection` from flags and successes already taken (see :func:`flags`)."""
     fail_scene = failure_scenes(recs, succ)
 
     def share(mask):
@@ -195,9 +200,11 @@ def failure_scenes(recs: List[dict], success: np.ndarray) -> np.ndarray:
     return np.array([not r["oracle"] for r in recs], bool) & ~np.asarray(success, bool)
 
 
-def _fa_if_calibrated(recs: List[dict], method: str, lam: float, lam_default: float, d: dict):
-    conf, flag, _ = flags(recs, method, lam, lam_default)
-    return false_alarms_if_calibrated(conf, flag, d["correct_flagged_rate"])
+def _detection_at(recs: List[dict], method: str, lam: float, lam_default: float):
+    """:func:`failure_detection` at λ and the false alarms calibration implies, from one set of flags."""
+    conf, flag, succ = flags(recs, method, lam, lam_default)
+    d = detection_shares(recs, flag, succ)
+    return d, false_alarms_if_calibrated(conf, flag, d["correct_flagged_rate"])
 
 
 def _fa_fields(fa) -> dict:
@@ -309,18 +316,16 @@ def write_report(records: List[dict], opts, out: Path, machine: str, wall_s: flo
                 recs = [r for r in grecs if m in r["methods"]]
                 if not recs:
                     continue
-                conf = np.array([np.nan if r["methods"][m]["confidence"] is None else r["methods"][m]["confidence"]
-                                 for r in recs], float)
-                succ = np.array([r["methods"][m]["success"] for r in recs], bool)
+                conf, _, succ = flags(recs, m, None)
                 fail_scene = failure_scenes(recs, succ)
+                cells = []
                 for lam in opts.lambdas:
                     f, fa = fsrr(conf, fail_scene, lam), false_alarm_rate(conf, succ, lam)
                     fs_rows.append({"method": m, "set": recs[0]["set"], "group": g, "lambda": lam, "fsrr": f,
                                     "false_alarm": fa, "failure_scenes": int(fail_scene.sum()),
                                     "successes": int(succ.sum())})
-                rows.append([m, g, f"{int(fail_scene.sum())} / {int(succ.sum())}"] +
-                            [f"{_fmt(100 * fsrr(conf, fail_scene, lam), 0)} / "
-                             f"{_fmt(100 * false_alarm_rate(conf, succ, lam), 0)}" for lam in opts.lambdas])
+                    cells.append(f"{_fmt(100 * f, 0)} / {_fmt(100 * fa, 0)}")
+                rows.append([m, g, f"{int(fail_scene.sum())} / {int(succ.sum())}"] + cells)
         md += ["## Table 6 analog: failure-scene recognition vs λ", "",
                "Each cell: FSRR (%) = share of failure scenes (no correct candidate, and the refined answer "
                "wrong too) flagged failed (confidence < λ) / "
@@ -435,16 +440,17 @@ def _failure_detection_section(groups, evaluators, conf_methods, lambdas, lam_de
                 continue
             if m in conf_methods:
                 mine = [r for r in recs if m in r["methods"]]
-                ds = [failure_detection(recs, m, lam, lam_default) for lam in lambdas]
-                for lam, d in zip(lambdas, ds):
+                at = {lam: _detection_at(mine, m, lam, lam_default) for lam in dict.fromkeys([*lambdas, lam_default])}
+                for lam in lambdas:
+                    d, fa = at[lam]
                     csv_rows.append({"group": g, "method": m, "lambda": lam, "rule": "confidence < lambda or gate",
-                                     **d, **_fa_fields(_fa_if_calibrated(mine, m, lam, lam_default, d))})
+                                     **d, **_fa_fields(fa)})
+                ds = [at[lam][0] for lam in lambdas]
                 d0 = ds[0]
                 sweep.append([m, g, f"{d0['failure_scenes']} / {d0['wrong']} / {d0['correct']}"] +
                              [" / ".join(_share_cell(d, k) for k in ("failure_scenes", "wrong", "correct"))
                               for d in ds])
-                dh = failure_detection(recs, m, lam_default, lam_default)
-                fa = _fa_if_calibrated(mine, m, lam_default, lam_default, dh)
+                dh, fa = at[lam_default]
                 head.append([g, m, f"confidence < {lam_default:g} or gate"] +
                             [_share_cell(dh, k, 1, True) for k in ("failure_scenes", "wrong", "correct")]
                             + [_fa_cell(fa), str(dh["rescued"])])
