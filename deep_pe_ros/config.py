@@ -95,6 +95,15 @@ class Config:
     # with a sensor and a trust head's free-space stage: the m most confident candidates are refined and
     # tested for violation, and the most confident after that test wins (1 = only the first is tested)
     free_space_rerank: int = 4
+    # Deep-PE with a trust head: candidates whose free-space violation exceeds max_violation are not chosen
+    # while another shortlisted candidate passes (the gate would fail them anyway)
+    free_space_screen: bool = False
+    # ... with points "clearly in front" at more than this many voxels: an unrefined candidate is still
+    # correct up to 6 voxels off (the object / indoor success rule), so the screen allows that much
+    screen_margin_factor: float = 6.0
+    # a cloud without a sensor model comes from a parallel-projection scanner looking along the z axis of
+    # its frame, in a sense that is not known (both are tested; the object preset's turntable scans)
+    parallel_scanner_fallback: bool = False
     # --- explicit metre overrides (0 = derive from voxel_size) ----------------------------------
     d_thr_m: float = 0.0
     inlier_threshold_m: float = 0.0
@@ -148,6 +157,10 @@ class Config:
     @property
     def visibility_margin(self) -> float:
         return self.visibility_margin_factor * self.voxel_size
+
+    @property
+    def screen_margin(self) -> float:
+        return self.screen_margin_factor * self.voxel_size
 
     def sensor_override(self) -> Optional[dict]:
         """The configured sensor as a dict for ``visibility.sensor_from_dict``; None = use the cloud's."""
@@ -213,7 +226,7 @@ class Config:
         need(self.n_pow >= 1, "n_pow", "must be >= 1")
         need(0 <= self.icp_iters <= 1000, "icp_iters", "must be in [0, 1000] (0 = no final ICP)")
         need(self.max_keypoints >= 0, "max_keypoints", "must be >= 0 (0 = all)")
-        for name in ("normal_radius_factor", "fpfh_radius_factor", "d_thr_factor",
+        for name in ("normal_radius_factor", "fpfh_radius_factor", "d_thr_factor", "screen_margin_factor",
                      "nms_radius_factor", "inlier_factor", "refine_factor", "icp_factor", "t_factor"):
             need(getattr(self, name) > 0, name, "must be > 0")
         need(len(tuple(self.viewpoint)) == 3, "viewpoint", "must have three numbers")
@@ -270,6 +283,8 @@ def preset(name: str = "indoor", **overrides: Any) -> Config:
                      k1=40, k2=30, n_pow=20, max_keypoints=8000, d_thr_factor=2.0, max_violation=0.10)
     elif name == "object":
         # Every threshold is a multiple of the voxel, so an object scan is the indoor pipeline at 2 mm.
+        # (free_space_screen + parallel_scanner_fallback: measured on the real dev set, not taken; see
+        # benchmarks/real_dev/README.md, 2026-12-21 (day))
         cfg = Config(preset="object", voxel_size=0.002, max_violation=0.05)
     else:
         raise ConfigError(f"config: unknown preset {name!r} (use {', '.join(PRESETS)})")

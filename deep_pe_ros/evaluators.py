@@ -57,6 +57,7 @@ class Evaluator:
         raise NotImplementedError
 
     has_free_space_stage = False     # chosen_confidence uses the violation (the pipeline may re-rank by it)
+    screens_by_free_space = False    # the pipeline may drop candidates in free space before scoring
 
     def chosen_confidence(self, confidence: float, violation: Optional[float]) -> float:
         """The chosen, refined pose's confidence once its free-space violation is known (None: no sensor)."""

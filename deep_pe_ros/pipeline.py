@@ -110,7 +110,10 @@ def select(prep: Prepared, evaluator: Evaluator, config: Optional[Config] = None
         timings.setdefault("refine", 0.0)
         return fail_result
     t0 = time.perf_counter()
-    sl = shortlist(prep.cc, cfg, prep.num_hypotheses)
+    pv = _pair_visibility(ctx, cfg)
+    sl, screened, pv = _screen(shortlist(prep.cc, cfg, prep.num_hypotheses), prep, pv, evaluator, cfg)
+    timings["visibility"] = _ms(t0)              # range images (memoised per pair and target)
+    t0 = time.perf_counter()
     sub = prep.candidates.subset(sl)
     scores = evaluator.score(sub, ctx)
     for stage, ms in scores.timings_ms.items():
@@ -122,9 +125,6 @@ def select(prep: Prepared, evaluator: Evaluator, config: Optional[Config] = None
         T0 = scores.refined[j] if scores.refined is not None else prep.candidates.T[int(sl[j])]
         return sc2pcr.refine(T0, ctx.corr.P, ctx.corr.Q, cfg.refine_threshold, cfg.refine_iters)
 
-    t0 = time.perf_counter()
-    pv = _pair_visibility(ctx, cfg)
-    timings["visibility"] = _ms(t0)              # range images (memoised per pair and target)
     t0 = time.perf_counter()
     m = cfg.free_space_rerank if (pv is not None and evaluator.has_free_space_stage) else 1
     top = [int(j) for j in order[:m]]
@@ -177,7 +177,30 @@ def select(prep: Prepared, evaluator: Evaluator, config: Optional[Config] = None
                   candidates=prep.candidates, cc=prep.cc, shortlist=sl, scores=scores.score,
                   confidences=scores.confidence, best=best, num_correspondences=N, timings_ms=timings,
                   reason=reason, inlier_fraction=inliers / max(N, 1), visibility=violation,
-                  raw_confidence=raw, support=support, gate=bool(gates))
+                  raw_confidence=raw, support=support, gate=bool(gates), screened=screened)
+
+
+def _screen(sl: np.ndarray, prep: Prepared, pv, evaluator: Evaluator, cfg: Config):
+    """The shortlist less the candidates in free space (``Config.free_space_screen``), how many were
+    dropped, and the visibility used (the parallel-scanner fallback where the clouds carry no sensor).
+
+    The max_violation gate would fail those poses anyway; dropping them first lets the evaluator choose
+    among the poses the sensor allows. If every candidate violates, none is dropped (the gate fails the
+    answer).
+    """
+    if not (cfg.free_space_screen and cfg.max_violation > 0 and getattr(evaluator, "screens_by_free_space", False)):
+        return sl, 0, pv
+    if pv is None and cfg.parallel_scanner_fallback:
+        from . import visibility
+
+        pv = visibility.parallel_scanner(prep.ctx, cfg.visibility_window, cfg.visibility_points)
+    if pv is None or len(sl) < 2:
+        return sl, 0, pv
+    sub = prep.candidates.subset(sl)
+    keep = np.asarray(pv.statistics(sub.R, sub.t, cfg.screen_margin).violation) <= cfg.max_violation
+    if not keep.any() or keep.all():
+        return sl, 0, pv
+    return sl[keep], int((~keep).sum()), pv
 
 
 def _pair_visibility(ctx: PairContext, cfg: Config):

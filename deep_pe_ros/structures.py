@@ -129,6 +129,7 @@ class Result:
     visibility: Optional[float] = None    # free-space violation share of ``transform`` (with a sensor model)
     raw_confidence: Optional[float] = None   # Deep-PE's network output for the chosen pose (before calibration)
     support: Optional[int] = None         # shortlisted candidates that agree with the chosen one
+    screened: int = 0                     # shortlisted candidates dropped for their free-space violation
     target_reused: bool = False           # the target's features came from an earlier pair (Pipeline)
 
     def candidate_score(self, index: int) -> Optional[float]:

@@ -25,7 +25,7 @@ import numpy as np
 if TYPE_CHECKING:
     import torch
 
-SENSOR_MODELS = ("none", "pinhole", "spherical")
+SENSOR_MODELS = ("none", "pinhole", "spherical", "parallel")
 
 
 class SensorError(ValueError):
@@ -144,7 +144,53 @@ class Spherical:
         return {"model": "spherical", **{k: v for k, v in asdict(self).items() if math.isfinite(v)}}
 
 
-SensorModel = Union[Pinhole, Spherical]
+@dataclass(frozen=True)
+class Parallel:
+    """Parallel-projection range scanner looking along +z of its frame: a laser-triangulation or
+    structured-light object scanner far from its small object, where every ray is nearly parallel.
+    Pixels are ``pixel`` metres on a side, column 0 / row 0 start at x = ``x0`` / y = ``y0``; range = z
+    (it may be negative: only differences of range are ever compared).
+    """
+
+    rows: int
+    cols: int
+    pixel: float
+    x0: float
+    y0: float
+
+    kind = "parallel"
+
+    def validate(self) -> "Parallel":
+        if self.rows < 1 or self.cols < 1 or not self.pixel > 0:
+            raise SensorError(f"parallel: rows, cols must be >= 1 and pixel > 0 (got {self.rows}x{self.cols}, "
+                              f"{self.pixel})")
+        return self
+
+    @property
+    def shape(self):
+        return self.rows, self.cols
+
+    def project(self, xyz):
+        import torch
+        col = torch.floor((xyz[..., 0] - self.x0) / self.pixel)
+        row = torch.floor((xyz[..., 1] - self.y0) / self.pixel)
+        r = xyz[..., 2]
+        valid = torch.isfinite(r) & (row >= 0) & (row < self.rows) & (col >= 0) & (col < self.cols)
+        return _int(row, valid), _int(col, valid), r, valid
+
+    @classmethod
+    def covering(cls, points: np.ndarray, pixel: float, pad: int = 8) -> "Parallel":
+        """The grid that covers ``points`` (x, y) with ``pad`` empty pixels on every side."""
+        p = np.asarray(points, np.float64).reshape(-1, 3)
+        lo = p[:, :2].min(0) - pad * pixel
+        n = np.ceil((p[:, :2].max(0) + pad * pixel - lo) / pixel).astype(int) + 1
+        return cls(int(n[1]), int(n[0]), float(pixel), float(lo[0]), float(lo[1])).validate()
+
+    def to_dict(self) -> dict:
+        return {"model": "parallel", **asdict(self)}
+
+
+SensorModel = Union[Pinhole, Spherical, Parallel]
 
 
 def _num(d: dict, key: str, default=None) -> float:
@@ -161,6 +207,7 @@ def sensor_from_dict(d: Optional[dict]) -> Optional[SensorModel]:
     """A sensor model from a dict (pair files, ROS parameters); None for no/``none`` model.
 
     pinhole: width, height and either fx, fy (cx, cy default to the image centre) or hfov_deg, vfov_deg.
+    parallel: rows, cols, pixel, x0, y0 (see :class:`Parallel`; the object preset builds one itself).
     spherical: rows (or v_res / beams), v_fov_deg [min, max] (or v_min_deg, v_max_deg), and cols or
     h_res_deg; optional h_fov_deg (360), h_min_deg. Both: optional min_range / max_range (0 = none).
     """
@@ -169,6 +216,9 @@ def sensor_from_dict(d: Optional[dict]) -> Optional[SensorModel]:
     model = str(d.get("model", "none")).lower()
     if model == "none":
         return None
+    if model == "parallel":
+        return Parallel(int(_num(d, "rows")), int(_num(d, "cols")), _num(d, "pixel"), _num(d, "x0"),
+                        _num(d, "y0")).validate()
     rng = {"min_range": _num(d, "min_range", 0.0)}
     mx = _num(d, "max_range", 0.0)
     rng["max_range"] = mx if mx > 0 else math.inf
@@ -399,6 +449,50 @@ class PairVisibility:
             R, t = _inverse(R, t)
         Rt, tt = _poses(*self._in_sensor(R, t))
         return _signed_gap(self.source_image if inverse else self.target_image, _moved(pts, Rt, tt))
+
+
+@dataclass
+class EitherSense:
+    """One pair seen by a parallel scanner looking along +z (``plus``) or along -z (``minus``) of the
+    cloud frames. Which one is not known, and both scans share the scanner, so each pose is charged the
+    sense under which it violates less: the true pose is near 0 % in the right sense, while a wrong one
+    has to be clear of free space in either sense to pass.
+    """
+
+    plus: PairVisibility
+    minus: PairVisibility
+
+    @property
+    def symmetric(self) -> bool:
+        return self.plus.symmetric
+
+    def statistics(self, R: np.ndarray, t: np.ndarray, margin: float) -> Visibility:
+        a, b = self.plus.statistics(R, t, margin), self.minus.statistics(R, t, margin)
+        pick = b.violation < a.violation
+        return Visibility(**{k: np.where(pick, getattr(b, k), getattr(a, k)) for k in a.__dataclass_fields__})
+
+
+_FLIP_Z = np.diag([1.0, -1.0, -1.0, 1.0])   # a sensor frame looking along -z of the cloud frame (x kept)
+
+
+def parallel_scanner(ctx, window: int = 1, max_points: int = 2000) -> Optional[EitherSense]:
+    """The pair as seen by a parallel-projection scanner along the cloud frames' z axis, in either sense
+    (:class:`EitherSense`), with pixels of one voxel; None without both raw clouds.
+
+    For object scans that carry no sensor model: a turntable or arm scan is stored in its scanner's
+    frame, whose z axis is the viewing direction (the optical-frame convention, REP 103).
+    """
+    tc, sc = ctx.target_cloud, ctx.source_cloud
+    if tc is None or sc is None or not len(tc.points) or not len(sc.points):
+        return None
+    pixel = float(ctx.config.voxel_size)
+    both = np.concatenate([np.asarray(tc.points, np.float64), np.asarray(sc.points, np.float64)])
+    sides = []
+    for E in (None, _FLIP_Z):
+        pts = both if E is None else both @ E[:3, :3]          # cloud frame -> that sensor frame
+        model = Parallel.covering(pts, pixel).to_dict()
+        sides.append(pair_visibility(ctx, window, model, max_points, True, E))
+    return EitherSense(*sides)
 
 
 def cloud_sensor(cloud, override: Optional[dict] = None) -> Optional[SensorModel]:

@@ -225,6 +225,11 @@ class DeepPEEvaluator(Evaluator):
                       support=cues.support)
 
     @property
+    def screens_by_free_space(self) -> bool:
+        """The trust head sees the free-space cue (Config.free_space_screen); the raw network does not."""
+        return self.head is not None
+
+    @property
     def has_free_space_stage(self) -> bool:
         return self.head is not None and self.head.vis_w is not None
 

@@ -110,6 +110,15 @@ PARAMS: Tuple[Param, ...] = (
     Param("free_space_rerank", int, "With a sensor model and a trust head that has a free-space stage: the "
           "m most confident candidates are refined and tested for free-space violation, and the most confident "
           "after that test wins (1 = only the most confident is tested).", field="free_space_rerank", range=(1, 64)),
+    Param("free_space_screen", bool, "Deep-PE with a trust head and a sensor model: candidates whose free-space "
+          "violation exceeds max_violation are not chosen while another candidate passes.",
+          field="free_space_screen"),
+    Param("screen_margin_factor", float, "free_space_screen: a point is 'clearly in front' beyond this many "
+          "voxels (an unrefined candidate may be this far off and still correct).", field="screen_margin_factor",
+          range=(0.01, 100.0)),
+    Param("parallel_scanner_fallback", bool, "free_space_screen for clouds without a sensor model: assume a "
+          "parallel-projection scanner looking along the cloud frame's z axis, in either sense.",
+          field="parallel_scanner_fallback"),
     Param("pairing", str, "How clouds are paired: 'synchronized' pairs a source and a target whose stamps "
           "differ by at most sync_slop; 'latest_target' registers every source against the newest target.",
           choices=PAIRINGS, default="synchronized"),
