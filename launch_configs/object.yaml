@@ -42,6 +42,9 @@ register_node:
     fsv_weight: 100.0         # fsv score = ln(CC) - fsv_weight x violation
     max_violation: 0.05       # fail poses with a larger free-space violation share (0 = off)
     free_space_rerank: 4      # with a sensor: test the 4 most confident candidates' violation
+    free_space_screen: false  # opt-in: drop candidates above max_violation before the trust head
+    screen_margin_factor: 6.0 # ... 'in front' beyond 6 voxels (candidates are unrefined)
+    parallel_scanner_fallback: false  # ... no sensor model: a parallel scanner along z, either sense
     pairing: synchronized     # synchronized | latest_target
     sync_slop: 0.05           # s
     publish_aligned_cloud: false
