@@ -188,12 +188,12 @@ def _screen(sl: np.ndarray, prep: Prepared, pv, evaluator: Evaluator, cfg: Confi
     among the poses the sensor allows. If every candidate violates, none is dropped (the gate fails the
     answer).
     """
-    if not (cfg.free_space_screen and cfg.max_violation > 0 and getattr(evaluator, "screens_by_free_space", False)):
+    if not (cfg.free_space_screen and cfg.max_violation > 0 and evaluator.screens_by_free_space):
         return sl, 0, pv
     if pv is None and cfg.parallel_scanner_fallback:
         from . import visibility
 
-        pv = visibility.parallel_scanner(prep.ctx, cfg.visibility_window, cfg.visibility_points)
+        pv = visibility.parallel_scanner(prep.ctx, cfg)
     if pv is None or len(sl) < 2:
         return sl, 0, pv
     sub = prep.candidates.subset(sl)

@@ -207,9 +207,10 @@ def sensor_from_dict(d: Optional[dict]) -> Optional[SensorModel]:
     """A sensor model from a dict (pair files, ROS parameters); None for no/``none`` model.
 
     pinhole: width, height and either fx, fy (cx, cy default to the image centre) or hfov_deg, vfov_deg.
-    parallel: rows, cols, pixel, x0, y0 (see :class:`Parallel`; the object preset builds one itself).
     spherical: rows (or v_res / beams), v_fov_deg [min, max] (or v_min_deg, v_max_deg), and cols or
     h_res_deg; optional h_fov_deg (360), h_min_deg. Both: optional min_range / max_range (0 = none).
+    parallel: rows, cols, pixel, x0, y0, no range limits (see :class:`Parallel`; built by
+    :func:`parallel_scanner`).
     """
     if not d:
         return None
@@ -462,10 +463,6 @@ class EitherSense:
     plus: PairVisibility
     minus: PairVisibility
 
-    @property
-    def symmetric(self) -> bool:
-        return self.plus.symmetric
-
     def statistics(self, R: np.ndarray, t: np.ndarray, margin: float) -> Visibility:
         a, b = self.plus.statistics(R, t, margin), self.minus.statistics(R, t, margin)
         pick = b.violation < a.violation
@@ -475,24 +472,29 @@ class EitherSense:
 _FLIP_Z = np.diag([1.0, -1.0, -1.0, 1.0])   # a sensor frame looking along -z of the cloud frame (x kept)
 
 
-def parallel_scanner(ctx, window: int = 1, max_points: int = 2000) -> Optional[EitherSense]:
+def parallel_scanner(ctx, cfg) -> Optional[EitherSense]:
     """The pair as seen by a parallel-projection scanner along the cloud frames' z axis, in either sense
-    (:class:`EitherSense`), with pixels of one voxel; None without both raw clouds.
+    (:class:`EitherSense`), with pixels of one voxel and a Config's window and point budget (memoised in
+    ctx.cache, like :func:`from_config`); None without both raw clouds.
 
     For object scans that carry no sensor model: a turntable or arm scan is stored in its scanner's
     frame, whose z axis is the viewing direction (the optical-frame convention, REP 103).
     """
+    key = f"visibility/parallel/{cfg.visibility_window}/{cfg.visibility_points}/{cfg.voxel_size}"
+    if key in ctx.cache:
+        return ctx.cache[key]
     tc, sc = ctx.target_cloud, ctx.source_cloud
-    if tc is None or sc is None or not len(tc.points) or not len(sc.points):
-        return None
-    pixel = float(ctx.config.voxel_size)
-    both = np.concatenate([np.asarray(tc.points, np.float64), np.asarray(sc.points, np.float64)])
-    sides = []
-    for E in (None, _FLIP_Z):
-        pts = both if E is None else both @ E[:3, :3]          # cloud frame -> that sensor frame
-        model = Parallel.covering(pts, pixel).to_dict()
-        sides.append(pair_visibility(ctx, window, model, max_points, True, E))
-    return EitherSense(*sides)
+    out = None
+    if tc is not None and sc is not None and len(tc.points) and len(sc.points):
+        both = np.concatenate([np.asarray(tc.points, np.float64), np.asarray(sc.points, np.float64)])
+        sides = []
+        for E in (None, _FLIP_Z):
+            pts = both if E is None else both @ E[:3, :3]          # cloud frame -> that sensor frame
+            model = Parallel.covering(pts, float(cfg.voxel_size)).to_dict()
+            sides.append(pair_visibility(ctx, cfg.visibility_window, model, cfg.visibility_points, True, E))
+        out = EitherSense(*sides)
+    ctx.cache[key] = out
+    return out
 
 
 def cloud_sensor(cloud, override: Optional[dict] = None) -> Optional[SensorModel]:

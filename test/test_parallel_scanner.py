@@ -56,7 +56,7 @@ def _turned(T, prep, deg):
 @pytest.mark.parametrize("flip", [False, True])
 def test_true_pose_is_clear_in_one_sense_and_a_turned_pose_is_not_in_either(object_pair, flip):
     prep, cfg, T = _ctx(object_pair, flip)
-    pv = vis.parallel_scanner(prep.ctx, cfg.visibility_window, cfg.visibility_points)
+    pv = vis.parallel_scanner(prep.ctx, cfg)
     m = cfg.screen_margin
 
     def v(side, X):
@@ -70,20 +70,23 @@ def test_true_pose_is_clear_in_one_sense_and_a_turned_pose_is_not_in_either(obje
 
 
 class _Judge:
-    """A stand-in evaluator with a trust head's screen: confidences as given."""
+    """A stand-in evaluator with a trust head's screen: each of ``poses`` gets its confidence in ``conf``,
+    wherever it stands in the (possibly screened) shortlist.
+    """
 
     name = "judge"
     has_confidence = True
     has_free_space_stage = False
 
-    def __init__(self, conf, screens=True):
-        self.conf = np.asarray(conf, np.float64)
+    def __init__(self, poses, conf, screens=True):
+        self.poses, self.conf = np.asarray(poses, np.float64), np.asarray(conf, np.float64)
         self.screens_by_free_space = screens
         self.seen = None
 
     def score(self, candidates, ctx):
         self.seen = len(candidates)
-        c = self.conf[:len(candidates)] if len(candidates) == len(self.conf) else self.conf[-len(candidates):]
+        which = [int(np.argmin(np.abs(self.poses - T).sum(axis=(1, 2)))) for T in candidates.T]
+        c = self.conf[which]
         return Scores(score=c.copy(), confidence=c.copy())
 
     def chosen_confidence(self, confidence, violation):
@@ -95,22 +98,27 @@ def test_screen_drops_the_favourite_in_free_space_and_keeps_all_when_all_violate
     prep, cfg, T = _ctx(object_pair)
     wrong = _turned(T, prep, 40.0)
     cfg = cfg.replace(delta=1.0, icp_iters=0)
-    two = Prepared(ctx=prep.ctx, candidates=Candidates.from_transforms(np.stack([wrong, T])),
-                   cc=np.array([20.0, 10.0]), timings_ms={})
-    res = select(two, _Judge([0.9, 0.8]), cfg)
+    poses = np.stack([wrong, T])
+    two = Prepared(ctx=prep.ctx, candidates=Candidates.from_transforms(poses), cc=np.array([20.0, 10.0]),
+                   timings_ms={})
+
+    def judge(screens=True):
+        return _Judge(poses, [0.9, 0.8], screens)
+
+    res = select(two, judge(), cfg)
     assert res.best == 1 and res.screened == 1 and not res.failed    # the true pose, though less favoured
     assert res.visibility is not None and res.visibility < 0.01
     # without the screen (the raw network, or the option off) the favourite wins; the clouds carry no
     # sensor model, so there is no free-space test at all then
     off = cfg.replace(free_space_screen=False)
-    for judge, c in ((_Judge([0.9, 0.8], screens=False), cfg), (_Judge([0.9, 0.8]), off)):
-        res = select(two, judge, c)
-        assert res.best == 0 and res.screened == 0 and judge.seen == 2 and res.visibility is None
+    for j, c in ((judge(screens=False), cfg), (judge(), off)):
+        res = select(two, j, c)
+        assert res.best == 0 and res.screened == 0 and j.seen == 2 and res.visibility is None
     # no sensor model and no fallback: nothing to screen with
-    res = select(two, _Judge([0.9, 0.8]), cfg.replace(parallel_scanner_fallback=False))
+    res = select(two, judge(), cfg.replace(parallel_scanner_fallback=False))
     assert res.best == 0 and res.screened == 0 and res.visibility is None
     # every candidate in free space: none is dropped, the gate fails the answer
-    both = Prepared(ctx=prep.ctx, candidates=Candidates.from_transforms(np.stack([wrong, _turned(T, prep, -50.0)])),
-                    cc=np.array([20.0, 10.0]), timings_ms={})
-    res = select(both, _Judge([0.9, 0.8]), cfg)
+    bad = np.stack([wrong, _turned(T, prep, -50.0)])
+    both = Prepared(ctx=prep.ctx, candidates=Candidates.from_transforms(bad), cc=np.array([20.0, 10.0]), timings_ms={})
+    res = select(both, _Judge(bad, [0.9, 0.8]), cfg)
     assert res.screened == 0 and res.failed and res.gate and "free-space violation" in res.reason

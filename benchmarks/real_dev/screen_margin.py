@@ -41,7 +41,7 @@ def main(argv=None) -> int:
         if not len(sl):
             continue
         sub = prep.candidates.subset(sl)
-        pv = visibility.parallel_scanner(prep.ctx, cfg.visibility_window, cfg.visibility_points)
+        pv = visibility.parallel_scanner(prep.ctx, cfg)
         rows.append((is_success(sub.T, p["T"], "object", voxel=cfg.voxel_size),
                      {m: np.asarray(pv.statistics(sub.R, sub.t, m * cfg.voxel_size).violation) for m in MARGINS}))
     print(f"{len(rows)} pairs, {sum(ok.any() for ok, _ in rows)} with a correct shortlisted candidate")
