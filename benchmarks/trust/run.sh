@@ -165,3 +165,13 @@ $D bench --data ../shared/data/real/dev --extra-weights deep_pe_raw=@none --extr
 $D bench --data datasets/test/indoor_hi datasets/test/indoor_lo datasets/test/outdoor --evaluators cc,mae,mse,fs_tcd,fsv,deep_pe \
    --extra-weights deep_pe_raw=@none --extra-weights "$NOFS" --peers "" --out benchmarks/trust_generated
 .venv/bin/python benchmarks/real_dev/per_pair.py
+# --- 2026-12-21 (night): the parallel-scanner violation as a ranking cue beside the object head, fitted on the
+#     wave-relief val sets (above), counted on the bump- and fine-relief val sets (above; val_object3 without
+#     object_none) and the dev dragon; concatenated multi-scale FPFH. Measured, not taken -------------------------
+.venv/bin/python benchmarks/real_dev/violation_rank.py --cache runs/violation_rank --pattern 'dragon*' \
+   --fit datasets/val_object/object_{lo,hi,none,lo2,hi2} \
+   --held datasets/val_object2/object_{lo,hi,none,lo2,hi2} datasets/val_object3/object_{lo,hi,lo2,hi2} \
+   --data ../shared/data/real/dev
+.venv/bin/python benchmarks/features/multiscale_fpfh.py ../shared/data/real/dev --pattern 'dragon*' --radii 5 3,5,8 4,6 5,8 3,5
+.venv/bin/python benchmarks/features/multiscale_fpfh.py ../shared/data/real/dev --pattern 'dragon*' --lo 0.3 --hi 1.01 \
+   --radii 5 3,5,8 4,6
