@@ -21,8 +21,8 @@ from deep_pe_ros import features as F
 from deep_pe_ros import matching, sc2pcr
 from deep_pe_ros.config import preset
 from deep_pe_ros.data import load_pair
-from deep_pe_ros.evaluators import correspondence_count
-from deep_pe_ros.metrics import is_success
+from deep_pe_ros.evaluators import PairContext, correspondence_count
+from deep_pe_ros.metrics import inlier_ratio, is_success
 from deep_pe_ros.pipeline import shortlist
 from deep_pe_ros.structures import Features
 
@@ -62,16 +62,15 @@ def main(argv=None) -> int:
         for p in tqdm(pairs, desc=spec, unit="pair", leave=False):
             v = float(p["voxel"]) if np.isfinite(p["voxel"]) else None
             cfg = preset(args.kind, voxel_size=v)
-            corr = matching.match(multiscale(p["src"], cfg, radii), multiscale(p["tgt"], cfg, radii),
-                                  cfg.max_correspondences, cfg.mutual, 0, cfg.seed)
+            fs, ft = multiscale(p["src"], cfg, radii), multiscale(p["tgt"], cfg, radii)
+            corr = matching.match(fs, ft, cfg.max_correspondences, cfg.mutual, 0, cfg.seed)
             T = np.asarray(p["T"], np.float64)
-            irs.append(float((np.linalg.norm(corr.P @ T[:3, :3].T + T[:3, 3] - corr.Q, axis=1)
-                              < cfg.inlier_threshold).mean()))
+            irs.append(inlier_ratio(corr.P, corr.Q, T, cfg.inlier_threshold))
             c = sc2pcr.generate(corr.P, corr.Q, cfg.d_thr, cfg.nms_radius, cfg.seed_ratio, cfg.k1, cfg.k2, cfg.n_pow)
             if not len(c):
                 continue
-            res = np.linalg.norm(np.einsum("nij,mj->nmi", c.R, corr.P) + c.t[:, None] - corr.Q[None], axis=2)
-            cc = correspondence_count(res, cfg.inlier_threshold)
+            ctx = PairContext(source=fs, target=ft, corr=corr, config=cfg)
+            cc = correspondence_count(ctx.residuals(c), cfg.inlier_threshold)     # as pipeline.prepare counts
             sl = shortlist(cc, cfg)
             ok = is_success(c.T[sl], T, args.kind, voxel=cfg.voxel_size)
             oracle += bool(ok.any())

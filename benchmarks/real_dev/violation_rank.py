@@ -76,12 +76,13 @@ def rows_of(folder: str, pattern: str, cache: Path, evs: dict) -> list:
             T = np.asarray(p["T"], np.float64)
             true_sense = min(("plus", "minus"), key=lambda s: float(getattr(pv, s).statistics(
                 T[None, :3, :3], T[None, :3, 3], 6 * cfg.voxel_size).violation[0]))
+            # each sense once; "either" is EitherSense's rule (the lower of the two) on the same numbers
+            sense = {s: {m: np.asarray(getattr(pv, s).statistics(sub.R, sub.t, m * cfg.voxel_size).violation)
+                         for m in MARGINS} for s in ("plus", "minus")}
             row.update(conf=np.asarray(sc.confidence, np.float64),
                        ok=np.asarray(is_success(sub.T, T, "object", voxel=cfg.voxel_size), bool),
-                       either={m: np.asarray(pv.statistics(sub.R, sub.t, m * cfg.voxel_size).violation)
-                               for m in MARGINS},
-                       true={m: np.asarray(getattr(pv, true_sense).statistics(sub.R, sub.t, m * cfg.voxel_size)
-                                           .violation) for m in MARGINS})
+                       either={m: np.minimum(sense["plus"][m], sense["minus"][m]) for m in MARGINS},
+                       true=sense[true_sense])
         rows.append(row)
     cache.mkdir(parents=True, exist_ok=True)
     f.write_bytes(pickle.dumps(rows))
@@ -94,7 +95,10 @@ def features(r: dict, m: int, top=None) -> np.ndarray:
 
 
 def head_order(r: dict) -> np.ndarray:
-    return np.lexsort((np.arange(r["n"]), -r["conf"]))
+    """The shipped choice's order (highest calibrated confidence first, ties to the higher CC), once per row."""
+    if "order" not in r:
+        r["order"] = np.lexsort((np.arange(r["n"]), -r["conf"]))
+    return r["order"]
 
 
 def main(argv=None) -> int:
