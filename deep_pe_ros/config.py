@@ -15,6 +15,8 @@ from typing import Any, Optional
 from .kernels import COUNT_GEMM_PATHS  # kernels imports torch only inside its functions
 
 EVALUATORS = ("cc", "mae", "mse", "fs_tcd", "fsv", "deep_pe")
+FEATURES = ("fpfh", "learned", "fpfh+learned")
+PRESCORES = ("cc", "msac", "nms")
 SENSOR_MODELS = ("auto", "none", "pinhole", "spherical")
 DEVICES = ("auto", "cpu", "cuda")
 PRESETS = ("indoor", "outdoor", "object")
@@ -38,6 +40,11 @@ class Config:
     orient_normals: bool = True
     viewpoint: tuple = (0.0, 0.0, 0.0)
     max_keypoints: int = 0
+    # matching descriptor: fpfh, learned (deep_pe_ros/descriptor.py: a patch network over the keypoints'
+    # FPFH and normals, trained on generated pairs), or fpfh+learned (both matches of every matched source
+    # row, up to twice the correspondences); Deep-PE's own inputs stay FPFH either way
+    features: str = "fpfh"
+    descriptor_weights: str = ""        # learned descriptor weights; empty = the shipped file
     # --- matching -------------------------------------------------------------------------------
     mutual: bool = False
     max_correspondences: int = 2500
@@ -61,6 +68,9 @@ class Config:
     # --- evaluation -----------------------------------------------------------------------------
     evaluator: str = "deep_pe"
     delta: float = 0.4
+    # what ranks the candidates for the δ shortlist: cc (correspondence count), msac (the truncated
+    # quadratic sum, a softer count) or nms (CC order, near-duplicate poses after every distinct one)
+    shortlist_prescore: str = "cc"
     lambda_: float = 0.5
     k: int = 16
     t_factor: float = 2.0
@@ -224,6 +234,9 @@ class Config:
         need(math.isfinite(self.voxel_size) and self.voxel_size > 0, "voxel_size", "must be > 0")
         need(self.evaluator in EVALUATORS, "evaluator", f"must be one of {', '.join(EVALUATORS)}")
         need(self.device in DEVICES, "device", f"must be one of {', '.join(DEVICES)}")
+        need(self.shortlist_prescore in PRESCORES, "shortlist_prescore", f"must be one of {', '.join(PRESCORES)}")
+        need(self.features in FEATURES, "features", f"must be one of {', '.join(FEATURES)}")
+        need(isinstance(self.descriptor_weights, str), "descriptor_weights", "must be a file path (empty = shipped)")
         need(self.count_gemm in COUNT_GEMM_PATHS, "count_gemm", f"must be one of {', '.join(COUNT_GEMM_PATHS)}")
         need(isinstance(self.calibration, str), "calibration", "must be auto, none or a trust-head file")
         need(0.0 < self.delta <= 1.0, "delta", "must be in (0, 1]")

@@ -1,4 +1,6 @@
-"""FPFH descriptors (Open3D) on voxel-downsampled keypoints, with normals oriented to the sensor."""
+"""FPFH descriptors (Open3D) on voxel-downsampled keypoints, with normals oriented to the sensor; the learned
+matching descriptor (``descriptor.py``) is added on top of them when ``features`` is ``learned``.
+"""
 
 from __future__ import annotations
 
@@ -70,3 +72,25 @@ def from_config(points: np.ndarray, config, viewpoint=None, what: str = "cloud")
     vp = None if not config.orient_normals else (config.viewpoint if viewpoint is None else viewpoint)
     return compute(points, config.voxel_size, config.normal_radius, config.fpfh_radius,
                    config.normal_max_nn, config.fpfh_max_nn, vp, config.max_keypoints, config.seed, what)
+
+
+def describe_learned(f: Features, config, rows: Optional[np.ndarray] = None) -> None:
+    """Give ``f`` the learned matching descriptor (``features: learned``) of ``rows`` (None = every row).
+
+    Only the rows that matching reads are described: the source's seeded subset, every target keypoint.
+    A target reused from an earlier pair keeps its descriptors.
+    """
+    if f.desc is not None and rows is None and f.memo.get("desc_rows") == "all":
+        return
+    from . import descriptor
+
+    model = descriptor.get(config.descriptor_weights, config.device)
+    d = model.describe(f.xyz, f.normals, f.fpfh, f.voxel_size, rows)
+    if rows is None:
+        f.desc = d
+        f.memo["desc_rows"] = "all"
+    else:
+        full = np.zeros((len(f), model.dim), np.float32)
+        full[rows] = d
+        f.desc = full
+        f.memo["desc_rows"] = "some"

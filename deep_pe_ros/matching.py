@@ -43,6 +43,48 @@ def _knn(A: np.ndarray, B: np.ndarray, k: int, chunk: int = 0, device: str = "cp
     return idx, dist
 
 
+def source_rows(n_src: int, max_correspondences: int, seed: int) -> np.ndarray:
+    """The source keypoints that uniform matching keeps: all, or a seeded subset above the cap."""
+    if n_src <= max_correspondences:
+        return np.arange(n_src, dtype=np.int64)
+    return np.sort(np.random.default_rng(seed).choice(n_src, max_correspondences, replace=False))
+
+
+def _with_descriptor(f: Features, descriptor: str) -> Features:
+    """``f`` whose ``match_desc`` is the named descriptor (a shallow view, nothing copied)."""
+    import dataclasses
+
+    if descriptor == "fpfh":
+        return dataclasses.replace(f, desc=None) if f.desc is not None else f
+    if descriptor == "learned":
+        if f.desc is None:
+            raise ValueError("matching: the learned descriptor was not computed for these features")
+        return f
+    raise ValueError(f"matching: unknown descriptor {descriptor!r}")
+
+
+def union(a: Correspondences, b: Correspondences) -> Correspondences:
+    """The matches of ``a`` and those of ``b`` that ``a`` does not already hold (two descriptors' opinions
+    of the same source rows: where one descriptor is wrong the other is often right).
+    """
+    seen = set(zip(a.src_idx.tolist(), a.tgt_idx.tolist()))
+    new = np.array([(s, t) not in seen for s, t in zip(b.src_idx.tolist(), b.tgt_idx.tolist())], bool)
+
+    def cat(x, y):
+        return None if x is None or y is None else np.concatenate([x, y[new]])
+
+    return Correspondences(src_idx=cat(a.src_idx, b.src_idx), tgt_idx=cat(a.tgt_idx, b.tgt_idx), P=cat(a.P, b.P),
+                           Q=cat(a.Q, b.Q), fdist=cat(a.fdist, b.fdist), knn_idx=cat(a.knn_idx, b.knn_idx),
+                           knn_dist=cat(a.knn_dist, b.knn_dist))
+
+
+def rows_matched(n_src: int, max_correspondences: int, mutual: bool, selection: str, seed: int):
+    """The source rows ``match`` will read (None = every row): what a learned descriptor must describe."""
+    if selection == "uniform" and not mutual:
+        return source_rows(n_src, max_correspondences, seed)
+    return None
+
+
 SELECTIONS = ("uniform", "ratio", "twoway", "spread", "twoway_spread")
 SPREAD_CELL_VOXELS = 10.0
 
@@ -73,7 +115,8 @@ def _keep_by_evidence(xyz: np.ndarray, ratio: np.ndarray, n: int, spread: bool, 
 
 
 def match(source: Features, target: Features, max_correspondences: int = 2500, mutual: bool = False,
-          k_rel: int = 0, seed: int = 0, selection: str = "uniform", device: str = "cpu") -> Correspondences:
+          k_rel: int = 0, seed: int = 0, selection: str = "uniform", device: str = "cpu",
+          descriptor: str = "auto") -> Correspondences:
     """Nearest target descriptor for every source keypoint (many-to-one allowed, as SC2-PCR does).
 
     With ``mutual`` only pairs that are each other's nearest neighbour survive. Above
@@ -82,30 +125,31 @@ def match(source: Features, target: Features, max_correspondences: int = 2500, m
     lowest feature-distance ratio to the second-best match; ``twoway`` = target→source matches join the
     source→target ones before the ratio ranking; ``spread`` / ``twoway_spread`` rank within spatial
     cells first. ``k_rel`` > 0 also keeps each source keypoint's k_rel feature neighbours for FS-TCD.
-    ``device``: where the descriptor GEMMs run (``cpu``, ``cuda``, ``auto``).
+    ``device``: where the descriptor GEMMs run (``cpu``, ``cuda``, ``auto``). ``descriptor``: ``fpfh``,
+    ``learned`` (``Features.desc``) or ``auto`` (the learned one when the features carry it).
     """
+    if descriptor != "auto":
+        source, target = _with_descriptor(source, descriptor), _with_descriptor(target, descriptor)
     if selection not in SELECTIONS:
         raise ValueError(f"correspondence_selection: unknown {selection!r} (use {', '.join(SELECTIONS)})")
     n_src = len(source)
     if selection == "uniform" and not mutual:
         # The seeded uniform subset does not depend on the matches, so draw it first and match only
         # the rows that are kept (the same rows and matches as matching all, then sampling).
-        rows = np.arange(n_src, dtype=np.int64)
-        if n_src > max_correspondences:
-            rows = np.sort(np.random.default_rng(seed).choice(n_src, max_correspondences, replace=False))
-        idx, dist = _knn(source.fpfh[rows], target.fpfh, max(1, k_rel), device=device)
+        rows = source_rows(n_src, max_correspondences, seed)
+        idx, dist = _knn(source.match_desc[rows], target.match_desc, max(1, k_rel), device=device)
         return Correspondences(src_idx=rows, tgt_idx=idx[:, 0].copy(), P=source.xyz[rows], Q=target.xyz[idx[:, 0]],
                                fdist=dist[:, 0].copy(), knn_idx=idx if k_rel else None,
                                knn_dist=dist if k_rel else None)
     k = max(2 if selection != "uniform" else 1, k_rel)
-    idx, dist = _knn(source.fpfh, target.fpfh, k, device=device)
+    idx, dist = _knn(source.match_desc, target.match_desc, k, device=device)
     src = np.arange(n_src, dtype=np.int64)
     tgt = idx[:, 0].copy()
     fd = dist[:, 0].copy()
     ratio = dist[:, 0] / np.maximum(dist[:, 1], 1e-6) if idx.shape[1] > 1 else np.zeros(len(src), np.float32)
     two = selection.startswith("twoway")
     if mutual or two:
-        back, bdist = _knn(target.fpfh, source.fpfh, 2 if two else 1, device=device)
+        back, bdist = _knn(target.match_desc, source.match_desc, 2 if two else 1, device=device)
     if mutual:
         keep = back[tgt, 0] == src
         src, tgt, fd, ratio = src[keep], tgt[keep], fd[keep], ratio[keep]

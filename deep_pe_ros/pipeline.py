@@ -1,4 +1,5 @@
-"""The registration pipeline: clouds → FPFH → matches → candidates (SC2-PCR + other sources) → evaluator → Result.
+"""The registration pipeline: clouds → FPFH (→ learned descriptor) → matches → candidates (SC2-PCR + other
+sources) → evaluator → Result.
 
 ``prepare`` does everything that does not depend on the evaluator, so the benchmark can let every
 evaluator choose from the very same candidates; ``select`` is the evaluator's turn plus the final
@@ -48,6 +49,7 @@ class Prepared:
     candidates: Candidates
     cc: np.ndarray
     timings_ms: Dict[str, float] = field(default_factory=dict)
+    msac: Optional[np.ndarray] = None      # MSAC score of every candidate (shortlist_prescore msac)
     num_hypotheses: int = 0
     source_errors: Dict[str, str] = field(default_factory=dict)   # a candidate source that raised on this pair
 
@@ -71,10 +73,19 @@ def prepare(source: CloudLike, target: CloudLike, config: Config, hypotheses: Op
     ft = target_features if target_features is not None else feat.from_config(tgt.points, config, tgt.viewpoint,
                                                                               "target")
     timings["features"] = _ms(t0)
+    if config.features != "fpfh":
+        t0 = time.perf_counter()
+        feat.describe_learned(ft, config)
+        feat.describe_learned(fs, config, matching.rows_matched(len(fs), config.max_correspondences, config.mutual,
+                                                                "uniform", config.seed))
+        timings["descriptor"] = _ms(t0)
     t0 = time.perf_counter()
     k_rel = config.fs_tcd_k_rel if (need_knn or config.evaluator == "fs_tcd") else 0
     corr = matching.match(fs, ft, config.max_correspondences, config.mutual, k_rel, config.seed,
-                          device=config.device)
+                          device=config.device, descriptor="fpfh" if config.features != "learned" else "learned")
+    if config.features == "fpfh+learned":
+        corr = matching.union(corr, matching.match(fs, ft, config.max_correspondences, config.mutual, k_rel,
+                                                   config.seed, device=config.device, descriptor="learned"))
     timings["matching"] = _ms(t0)
     gen = sources.generate(sources.PairInput(src, tgt, fs, ft, corr, config))   # SC2-PCR first (key "sc2pcr")
     timings.update(gen.timings_ms)
@@ -84,20 +95,71 @@ def prepare(source: CloudLike, target: CloudLike, config: Config, hypotheses: Op
         n_kept += len(hyp)
         cands = cands.concat(hyp)
     ctx = PairContext(source=fs, target=ft, corr=corr, config=config, source_cloud=src, target_cloud=tgt)
-    cc = correspondence_count(ctx.residuals(cands), config.inlier_threshold) if len(cands) else np.zeros(0)
+    if len(cands):
+        res = ctx.residuals(cands)
+        cc = correspondence_count(res, config.inlier_threshold)
+        msac = msac_score(res, config.inlier_threshold)
+    else:
+        cc = msac = np.zeros(0)
     return Prepared(ctx=ctx, candidates=cands, cc=cc, timings_ms=timings, num_hypotheses=n_kept,
-                    source_errors=gen.errors)
+                    source_errors=gen.errors, msac=msac)
 
 
-def shortlist(cc: np.ndarray, config: Config, num_hypotheses: int = 0) -> np.ndarray:
-    """δ pre-selection: the top ⌈δ·|H|⌉ candidates by CC, plus the last ``num_hypotheses`` (the kept
-    sources' poses and every external hypothesis: ``Prepared.num_hypotheses``), which are always kept.
+def msac_score(res: np.ndarray, tau: float) -> np.ndarray:
+    """Σ max(0, 1 − (r/τ)²) over the correspondences: a count that prefers tighter inliers."""
+    return np.clip(1.0 - (res / tau) ** 2, 0.0, None).sum(axis=1)
+
+
+NMS_DEG = 5.0          # pose NMS: two candidates within 5° and 3 voxels are the same pose for the shortlist
+NMS_VOXELS = 3.0
+
+
+def nms_order(cc: np.ndarray, R: np.ndarray, t: np.ndarray, deg: float, trans: float) -> np.ndarray:
+    """CC order, with every candidate within ``deg`` and ``trans`` of a better-counted kept one moved after
+    all the distinct poses (in CC order among themselves).
+    """
+    order = np.argsort(-cc, kind="stable")
+    Ro, to = R[order], t[order]
+    cos = np.clip((np.einsum("iab,jab->ij", Ro, Ro) - 1.0) / 2.0, -1.0, 1.0)
+    close = (cos > np.cos(np.radians(deg))) & (np.linalg.norm(to[:, None] - to[None], axis=-1) < trans)
+    later = np.arange(len(order))[None, :] > np.arange(len(order))[:, None]
+    close &= later
+    dup = np.zeros(len(order), bool)
+    for i in range(len(order)):
+        if not dup[i]:
+            dup |= close[i]
+    return np.concatenate([order[~dup], order[dup]])
+
+
+def shortlist(cc: np.ndarray, config: Config, num_hypotheses: int = 0, msac: Optional[np.ndarray] = None,
+              candidates: Optional[Candidates] = None) -> np.ndarray:
+    """δ pre-selection: the top ⌈δ·|H|⌉ candidates by the ``shortlist_prescore`` (CC; MSAC needs ``msac``,
+    pose NMS the ``candidates``), plus the last ``num_hypotheses`` (the kept sources' poses and every
+    external hypothesis: ``Prepared.num_hypotheses``), which are always kept.
     """
     n = len(cc) - num_hypotheses
     if n <= 0:
         return np.arange(len(cc))
-    keep = np.argsort(-cc[:n], kind="stable")[:config.shortlist_size(n)]
+    m = config.shortlist_size(n)
+    rule = config.shortlist_prescore
+    if rule == "msac":
+        if msac is None:
+            raise ValueError("shortlist_prescore msac: the candidates' MSAC scores are needed")
+        keep = np.argsort(-np.asarray(msac)[:n], kind="stable")[:m]
+    elif rule == "nms":
+        if candidates is None:
+            raise ValueError("shortlist_prescore nms: the candidates are needed")
+        keep = nms_order(cc[:n], candidates.R[:n], candidates.t[:n], NMS_DEG, NMS_VOXELS * config.voxel_size)[:m]
+    else:
+        keep = np.argsort(-cc[:n], kind="stable")[:m]
     return np.concatenate([keep, np.arange(n, len(cc))]).astype(np.int64)
+
+
+def shortlist_of(prep: Prepared, config: Optional[Config] = None, num_hypotheses: Optional[int] = None) -> np.ndarray:
+    """``shortlist`` of a prepared pair (its own config unless one is given)."""
+    cfg = config or prep.ctx.config
+    n = prep.num_hypotheses if num_hypotheses is None else num_hypotheses
+    return shortlist(prep.cc, cfg, n, prep.msac, prep.candidates)
 
 
 def select(prep: Prepared, evaluator: Evaluator, config: Optional[Config] = None) -> Result:
@@ -118,7 +180,7 @@ def select(prep: Prepared, evaluator: Evaluator, config: Optional[Config] = None
         return fail_result
     t0 = time.perf_counter()
     pv = _pair_visibility(ctx, cfg)
-    sl, screened, pv = _screen(shortlist(prep.cc, cfg, prep.num_hypotheses), prep, pv, evaluator, cfg)
+    sl, screened, pv = _screen(shortlist_of(prep, cfg), prep, pv, evaluator, cfg)
     timings["visibility"] = _ms(t0)              # range images (memoised per pair and target)
     t0 = time.perf_counter()
     sub = prep.candidates.subset(sl)
@@ -288,7 +350,8 @@ class Pipeline:
                        None if c.viewpoint is None else np.asarray(c.viewpoint).tolist(),
                        sorted(c.sensor.items()) if isinstance(c.sensor, dict) else c.sensor,
                        cfg.voxel_size, cfg.normal_radius, cfg.fpfh_radius, cfg.normal_max_nn, cfg.fpfh_max_nn,
-                       cfg.orient_normals, tuple(cfg.viewpoint), cfg.max_keypoints, cfg.seed)).encode())
+                       cfg.orient_normals, tuple(cfg.viewpoint), cfg.max_keypoints, cfg.seed, cfg.features,
+                       cfg.descriptor_weights, cfg.device)).encode())
         return h.hexdigest()
 
     def register(self, source: CloudLike, target: CloudLike, hypotheses: Optional[np.ndarray] = None) -> Result:

@@ -34,12 +34,20 @@ class Features:
     normals: np.ndarray   # (M, 3) float32
     fpfh: np.ndarray      # (M, 33) float32, rows of unit length
     voxel_size: float = 0.0
+    # The matching descriptor when it is not the FPFH (``features: learned``): (M, D) unit rows; rows the
+    # pipeline does not match (outside the source's seeded subset) are zero.
+    desc: Optional[np.ndarray] = field(default=None, repr=False, compare=False)
     # Pose-independent work derived from these keypoints (Deep-PE's two-level features, range images),
     # so a target reused across pairs (keyframe, latched map) is described once.
     memo: dict = field(default_factory=dict, repr=False, compare=False)
 
     def __len__(self) -> int:
         return int(self.xyz.shape[0])
+
+    @property
+    def match_desc(self) -> np.ndarray:
+        """The rows matching compares: the learned descriptor when there is one, else the FPFH."""
+        return self.fpfh if self.desc is None else self.desc
 
 
 @dataclass

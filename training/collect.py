@@ -21,7 +21,7 @@ from tqdm import tqdm
 from deep_pe_ros.config import preset
 from deep_pe_ros.evaluators import get_evaluator
 from deep_pe_ros.metrics import is_success
-from deep_pe_ros.pipeline import prepare, shortlist
+from deep_pe_ros.pipeline import prepare, shortlist_of
 from deep_pe_ros.structures import Cloud
 from deep_pe_ros.tools.data import load_pair
 from deep_pe_ros.tools.data.store import pair_paths
@@ -33,7 +33,10 @@ def main(argv=None) -> int:
     ap.add_argument("--out", required=True)
     ap.add_argument("--weights", default="", help="Deep-PE weights (default: the preset's shipped file)")
     ap.add_argument("--limit", type=int)
+    ap.add_argument("--max-correspondences", type=int, help="override the presets' correspondence cap")
     ap.add_argument("--no-sensor", action="store_true")
+    ap.add_argument("--features", choices=("fpfh", "learned", "fpfh+learned"), default=None,
+                    help="matching descriptor (default: the preset's)")
     args = ap.parse_args(argv)
     warnings.simplefilter("ignore")
     evs = {}
@@ -47,7 +50,8 @@ def main(argv=None) -> int:
         p = load_pair(f)
         kind = p["kind"] or "indoor"
         cfg = preset(kind, voxel_size=float(p["voxel"]) if np.isfinite(p["voxel"]) else None,
-                     calibration="none")        # the raw network output: the head is fitted on top of it
+                     calibration="none", features=args.features,
+                     max_correspondences=args.max_correspondences)   # the raw network output: the head is fitted on top
         if args.weights:
             cfg = cfg.replace(weights=args.weights)
         if kind not in evs:
@@ -60,9 +64,10 @@ def main(argv=None) -> int:
         n = len(c)
         conf = ev.score(c, prep.ctx).confidence if n else np.zeros(0)
         ok = is_success(c.T, p["T"], kind, voxel=cfg.voxel_size) if n else np.zeros(0, bool)
-        sl = shortlist(prep.cc, cfg) if n else np.zeros(0, np.int64)
+        sl = shortlist_of(prep, cfg, 0) if n else np.zeros(0, np.int64)
+        msac = prep.msac
         out.parent.mkdir(parents=True, exist_ok=True)
-        np.savez(out, R=c.R, t=c.t, cc=prep.cc, conf=conf, ok=ok, shortlist=sl, T_gt=p["T"],
+        np.savez(out, R=c.R, t=c.t, cc=prep.cc, msac=msac, conf=conf, ok=ok, shortlist=sl, T_gt=p["T"],
                  N=len(prep.ctx.corr), kind=kind, voxel=cfg.voxel_size, overlap=p["overlap"],
                  timings=json.dumps(prep.timings_ms))
     return 0

@@ -123,6 +123,20 @@ if want heads; then
   $K --head deep_pe_ros/weights/deep_pe_outdoor.trust.json $R/val_outdoor_outdoor $R/val_outdoor_outdoor_lo
 fi
 
+# --- descriptor: deep_pe_ros/weights/descriptor.pt, the learned matching descriptor (features: learned; not a
+#     preset's default: benchmarks/features). Its own generated sets (train seeds 20000 +, val seeds 20000 + of
+#     the val split), every world kind; the epoch kept is the one that matches the most val counterparts.
+if want descriptor; then
+  $G --kind object --split train --pairs 120 --bin any --seed 20000 --out datasets/train_desc/object
+  $G --kind indoor --split train --pairs 120 --bin any --seed 20000 --out datasets/train_desc/indoor
+  $G --kind outdoor --split train --pairs 60 --bin any --seed 20000 --out datasets/train_desc/outdoor
+  $G --kind object --split val --pairs 30 --bin lo --seed 20000 --out datasets/val_desc/object_lo
+  $G --kind indoor --split val --pairs 30 --bin lo --seed 20000 --out datasets/val_desc/indoor_lo
+  .venv/bin/python training/train_descriptor.py --train datasets/train_desc/object datasets/train_desc/indoor \
+      datasets/train_desc/outdoor --val datasets/val_desc/object_lo datasets/val_desc/indoor_lo \
+      --epochs 12 --out deep_pe_ros/weights/descriptor.pt
+fi
+
 # --- revisit: the LiDAR revisit val set (5-30 m apart, any relative heading; docs/data.md), scenes 1 050 000 +,
 #     disjoint from training (split) and from every other outdoor val set (seed offset). In its own folder, so that
 #     `--val datasets/val_outdoor` of the outdoor network does not pick it up. The test set is benchmarks/run.sh's.

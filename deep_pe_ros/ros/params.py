@@ -11,7 +11,17 @@ from __future__ import annotations
 from dataclasses import dataclass
 from typing import Any, Dict, Optional, Tuple
 
-from deep_pe_ros.config import COUNT_GEMM_PATHS, DEVICES, EVALUATORS, PRESETS, SENSOR_MODELS, Config, preset
+from deep_pe_ros.config import (
+    COUNT_GEMM_PATHS,
+    DEVICES,
+    EVALUATORS,
+    FEATURES,
+    PRESCORES,
+    PRESETS,
+    SENSOR_MODELS,
+    Config,
+    preset,
+)
 
 PAIRINGS = ("synchronized", "latest_target")
 
@@ -46,6 +56,10 @@ PARAMS: Tuple[Param, ...] = (
           field="voxel_size", range=(1e-4, 10.0), preset_derived=True),
     Param("delta", float, "Fraction of SC2-PCR candidates (ranked by correspondence count) that the "
           "evaluator scores, in (0, 1].", field="delta", range=(0.0, 1.0), preset_derived=True),
+    Param("shortlist_prescore", str, "What ranks the candidates for the delta shortlist: cc (correspondence "
+          "count), msac (truncated quadratic sum of the residuals) or nms (CC order, near-duplicate poses within "
+          "5 deg and 3 voxels of a better-counted one last).", field="shortlist_prescore", choices=PRESCORES,
+          preset_derived=True),
     Param("k", int, "Deep-PE neighbours per point.", field="k", range=(1, 128), preset_derived=True),
     Param("t", float, "Deep-PE neighbour distance threshold (m); 0 = auto (t_factor x voxel_size).",
           field="t_m", range=(0.0, 100.0), preset_derived=True),
@@ -53,6 +67,12 @@ PARAMS: Tuple[Param, ...] = (
           field="lambda_", range=(0.0, 1.0), preset_derived=True),
     Param("max_correspondences", int, "Cap on putative feature correspondences fed to SC2-PCR.",
           field="max_correspondences", range=(3, 1_000_000), preset_derived=True),
+    Param("features", str, "Matching descriptor: fpfh (FPFH at fpfh_radius_factor voxels), learned (a patch "
+          "network over the keypoints' FPFH and normals, trained on generated scans; runs on device) or "
+          "fpfh+learned (both matches of every matched source keypoint, up to twice the correspondences).",
+          field="features", choices=FEATURES, preset_derived=True),
+    Param("descriptor_weights", str, "Learned descriptor weights file; empty = the shipped default.",
+          field="descriptor_weights"),
     Param("candidate_sources", str, "Candidate generators, comma-separated, sc2pcr first: sc2pcr (SC2-PCR on the "
           "FPFH correspondences), kiss_matcher (KISS-Matcher on the raw clouds), ransac (Open3D RANSAC on the same "
           "correspondences, seeded), sc2pcr_r3 (SC2-PCR on FPFH at 3 voxels); the others' poses join the shortlist "

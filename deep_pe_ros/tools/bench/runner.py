@@ -22,7 +22,7 @@ from ... import icp
 from ...config import EVALUATORS, preset
 from ...evaluators import EvaluatorUnavailable, get_evaluator
 from ...metrics import inlier_ratio, is_success, pose_errors
-from ...pipeline import prepare, select, shortlist
+from ...pipeline import prepare, select, shortlist_of
 from ...sc2pcr import refine
 from ...structures import Cloud
 from .. import parallel
@@ -46,6 +46,7 @@ class BenchOptions:
     pairs: Optional[str] = None      # fnmatch pattern on the pair file's stem (e.g. 'dragon_*')
     extra_weights: Dict[str, str] = field(default_factory=dict)   # row name → Deep-PE weights file
     max_correspondences: Optional[int] = None
+    features: Optional[str] = None   # matching descriptor for every preset (None: each preset's own)
     use_sensor: bool = True          # False: ignore the pair files' sensors (no free-space reasoning)
     progress: bool = True
 
@@ -53,6 +54,8 @@ class BenchOptions:
         d = asdict(self)
         for k in ("out", "limit", "pairs", "progress", "data"):
             d.pop(k)
+        if d["features"] is None:       # the default; left out so records of earlier runs still resume
+            d.pop("features")
         if d["use_sensor"]:          # the default; left out so records of earlier runs still resume
             d.pop("use_sensor")
         d["models"] = self.models_digest()
@@ -124,6 +127,8 @@ def _pair_record(pair: dict, set_name: str, opts: BenchOptions, evs: _Evaluators
         overrides["voxel_size"] = float(pair["voxel"])
     if opts.max_correspondences:
         overrides["max_correspondences"] = opts.max_correspondences
+    if opts.features:
+        overrides["features"] = opts.features
     cfg = preset(kind, **overrides)
     voxel = float(pair.get("voxel", np.nan))
 
@@ -146,7 +151,7 @@ def _pair_record(pair: dict, set_name: str, opts: BenchOptions, evs: _Evaluators
     rec["inlier_ratio"] = inlier_ratio(corr.P, corr.Q, T_gt, cfg.inlier_threshold)
     ok_cands = success(cands.T) if len(cands) else np.zeros(0, bool)
     rec["oracle"] = bool(ok_cands.any())
-    rec["oracle_in_shortlist"] = bool(ok_cands[shortlist(prep.cc, cfg)].any()) if len(cands) else False
+    rec["oracle_in_shortlist"] = bool(ok_cands[shortlist_of(prep, cfg, 0)].any()) if len(cands) else False
     rec["timings_ms"] = dict(prep.timings_ms)
     swept = {}                                 # δ sweep: candidate → success once refined (IRLS + final ICP)
     for row in evs.rows:
@@ -176,7 +181,7 @@ def _pair_record(pair: dict, set_name: str, opts: BenchOptions, evs: _Evaluators
             all_scores = ev.score(cands, prep.ctx).score
             by_delta = {}
             for d in opts.deltas:
-                sl = shortlist(prep.cc, cfg.replace(delta=d))
+                sl = shortlist_of(prep, cfg.replace(delta=d), 0)
                 pick = int(sl[np.lexsort((np.arange(len(sl)), -all_scores[sl]))[0]])
                 if pick not in swept:          # most δ, and most rows, pick the same few candidates
                     T = refine(cands.T[pick], corr.P, corr.Q, cfg.refine_threshold, cfg.refine_iters)
@@ -363,6 +368,8 @@ def add_cli(subparsers) -> None:
                         "preset: object:W.pt) and optionally another trust head (auto, none, a .trust.json file, "
                         "or one per preset: indoor:A.json,outdoor:B.json), e.g. raw=W.pt@none; repeatable")
     p.add_argument("--max-correspondences", type=int, help="override the presets' correspondence cap")
+    p.add_argument("--features", choices=("fpfh", "learned", "fpfh+learned"),
+                   help="matching descriptor for every preset (default: each preset's own)")
     p.add_argument("--no-sensor", action="store_true",
                    help="ignore the sensor recorded in the pair files (fsv unavailable, no visibility channel)")
     p.add_argument("--quiet", action="store_true", help="no progress bar")
@@ -383,7 +390,7 @@ def run_cli(args) -> int:
                         evaluators=[e for e in args.evaluators.split(",") if e],
                         peers=[p for p in args.peers.split(",") if p], delta=args.delta,
                         lambdas=_floats(args.lambdas), deltas=_floats(args.deltas), limit=args.limit, pairs=args.pairs,
-                        extra_weights=extra, max_correspondences=args.max_correspondences,
+                        extra_weights=extra, max_correspondences=args.max_correspondences, features=args.features,
                         use_sensor=not args.no_sensor, progress=not args.quiet)
     print(run_bench(opts, workers=args.workers, address=args.ray_address))
     return 0
