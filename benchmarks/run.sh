@@ -11,7 +11,7 @@
 set -euo pipefail
 cd "$(dirname "$0")/.."
 D=.venv/bin/deep-pe
-STEPS=${*:-data main outdoor_revisit trust_generated real_dev ablation visibility ray loop_closure sources}
+STEPS=${*:-data main outdoor_revisit trust_generated real_dev ablation visibility ray loop_closure sources features shortlist}
 want() { [[ " $STEPS " == *" $1 "* ]]; }
 fresh() { if [ -n "${FRESH:-}" ]; then rm -f "$1/records.jsonl"; fi; }
 TEST="datasets/test/indoor_hi datasets/test/indoor_lo datasets/test/outdoor"
@@ -115,4 +115,37 @@ fi
 if want sources; then
   .venv/bin/python benchmarks/sources/measure.py --data datasets/test/outdoor ../shared/data/real/dev \
       datasets/test/outdoor_revisit --kinds outdoor --out benchmarks/sources
+fi
+
+# --- features: FPFH against the learned descriptor (deep_pe_ros/weights/descriptor.pt) and both together on the
+#     74 dev pairs, and FPFH against the learned descriptor on the generated LiDAR test sets; CC, FS-TCD, Deep-PE --
+feat_bench() {  # NAME FEATURES DATA...: one bench run, its report copied to benchmarks/features/NAME.md
+  local name=$1 f=$2; shift 2
+  fresh runs/features/$name
+  $D bench --data "$@" --evaluators cc,fs_tcd,deep_pe --peers "" --deltas 0.4 --features "$f" --quiet \
+      --out runs/features/$name
+  cp runs/features/$name/report.md benchmarks/features/$name.md
+}
+if want features; then
+  gen datasets/test/outdoor_revisit --kind outdoor --split test --pairs 60 --seed 50000 --bin revisit
+  for f in fpfh learned fpfh+learned; do feat_bench "dev_${f/+/_}" "$f" ../shared/data/real/dev; done
+  for f in fpfh learned; do
+    feat_bench "lidar_$f" "$f" datasets/test/outdoor datasets/test/outdoor_revisit     # dev LiDAR: in the dev_* runs
+  done
+fi
+
+# --- shortlist: how often a correct candidate survives each pre-score (CC, MSAC, pose NMS, flat-count δ), and its
+#     size, with FPFH and the learned descriptor, on generated val sets and the dev set (cues of training/collect.py)
+if want shortlist; then
+  gen datasets/val/indoor_lo --kind indoor --split val --pairs 40 --seed 0 --bin lo
+  gen datasets/val/outdoor --kind outdoor --split val --pairs 20 --seed 0
+  gen datasets/val_desc/object_lo --kind object --split val --pairs 30 --bin lo --seed 20000
+  gen datasets/val_revisit/outdoor_revisit --kind outdoor --split val --pairs 60 --seed 50000 --bin revisit
+  SETS="datasets/val/indoor_lo datasets/val_desc/object_lo datasets/val/outdoor datasets/val_revisit/outdoor_revisit"
+  for f in fpfh learned; do
+    .venv/bin/python training/collect.py --features $f --out runs/cues_$f $SETS ../shared/data/real/dev
+    C=runs/cues_$f
+    .venv/bin/python benchmarks/shortlist/analyze.py $C/val_indoor_lo $C/val_desc_object_lo $C/val_outdoor \
+        $C/val_revisit_outdoor_revisit $C/real_dev --out benchmarks/shortlist/$f.md
+  done
 fi

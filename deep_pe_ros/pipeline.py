@@ -159,7 +159,7 @@ def shortlist_of(prep: Prepared, config: Optional[Config] = None, num_hypotheses
     """``shortlist`` of a prepared pair (its own config unless one is given)."""
     cfg = config or prep.ctx.config
     n = prep.num_hypotheses if num_hypotheses is None else num_hypotheses
-    return shortlist(prep.cc, cfg, n, prep.msac, prep.candidates)
+    return shortlist(prep.cc, cfg, n, getattr(prep, "msac", None), prep.candidates)
 
 
 def select(prep: Prepared, evaluator: Evaluator, config: Optional[Config] = None) -> Result:

@@ -49,8 +49,8 @@ class Param:
 
 PARAMS: Tuple[Param, ...] = (
     Param("config", str, "Preset the other pipeline parameters start from; setting it resets "
-          "voxel_size, delta, k, t, lambda, max_correspondences, candidate_sources and max_violation to the "
-          "preset's values.",
+          "voxel_size, delta, k, t, lambda, max_correspondences, shortlist_prescore, features, candidate_sources and "
+          "max_violation to the preset's values.",
           field="preset", choices=PRESETS),
     Param("voxel_size", float, "Down-sampling voxel (m); every metric threshold scales with it.",
           field="voxel_size", range=(1e-4, 10.0), preset_derived=True),

@@ -311,7 +311,7 @@ def write_report(records: List[dict], opts, out: Path, machine: str, wall_s: flo
     rows = []
     for s in sets:
         recs = by_set[s]
-        for st in STAGES + tuple(k for k in ("range_images",) if all(k in r["timings_ms"] for r in recs)):
+        for st in STAGES + tuple(k for k in ("descriptor", "range_images") if all(k in r["timings_ms"] for r in recs)):
             v = [r["timings_ms"][st] for r in recs]
             rows.append([s, st, _fmt(np.median(v), 0), _fmt(_pct(v, 90), 0)])
         for m in methods:
