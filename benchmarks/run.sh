@@ -117,19 +117,19 @@ if want sources; then
       datasets/test/outdoor_revisit --kinds outdoor --out benchmarks/sources
 fi
 
-# --- features: FPFH against the learned descriptor (deep_pe_ros/weights/descriptor.pt) and both together on the
-#     74 dev pairs, and FPFH against the learned descriptor on the generated LiDAR test sets; CC, FS-TCD, Deep-PE --
+# --- features: FPFH against the learned descriptor (deep_pe_ros/weights/descriptor.pt) on the
+#     74 dev pairs and on the generated LiDAR test sets; CC, FS-TCD and Deep-PE choosing (the reports without plots) --
 feat_bench() {  # NAME FEATURES DATA...: one bench run, its report copied to benchmarks/features/NAME.md
   local name=$1 f=$2; shift 2
   fresh runs/features/$name
   $D bench --data "$@" --evaluators cc,fs_tcd,deep_pe --peers "" --deltas 0.4 --features "$f" --quiet \
       --out runs/features/$name
-  cp runs/features/$name/report.md benchmarks/features/$name.md
+  grep -v '^!\[' runs/features/$name/report.md > benchmarks/features/$name.md
 }
 if want features; then
   gen datasets/test/outdoor_revisit --kind outdoor --split test --pairs 60 --seed 50000 --bin revisit
-  for f in fpfh learned fpfh+learned; do feat_bench "dev_${f/+/_}" "$f" ../shared/data/real/dev; done
   for f in fpfh learned; do
+    feat_bench "dev_$f" "$f" ../shared/data/real/dev
     feat_bench "lidar_$f" "$f" datasets/test/outdoor datasets/test/outdoor_revisit     # dev LiDAR: in the dev_* runs
   done
 fi

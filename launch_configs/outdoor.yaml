@@ -7,10 +7,13 @@ register_node:
     config: outdoor           # preset: indoor | outdoor | object
     voxel_size: 0.3           # m
     delta: 0.4                # fraction of candidates the evaluator scores, (0, 1]
+    shortlist_prescore: cc    # what ranks the candidates for the delta shortlist: cc | msac | nms
     k: 16                     # Deep-PE neighbours per point
     t: 0.0                    # m, Deep-PE neighbour threshold; 0 = 2 x voxel_size
     lambda: 0.5               # confidence below this = failure
     max_correspondences: 2500
+    features: fpfh            # matching descriptor: fpfh | learned | fpfh+learned (docs/design.md)
+    descriptor_weights: ""    # "" = the shipped learned descriptor
     candidate_sources: sc2pcr  # sc2pcr first, then any of sc2pcr_r3, ransac, kiss_matcher (docs/design.md)
     icp_iters: 20             # final point-to-plane ICP of the chosen pose (0 = off)
     icp_distance: 0.0         # m, its correspondence distance; 0 = 1 x voxel_size
