@@ -10,6 +10,7 @@ from __future__ import annotations
 import dataclasses
 import math
 from dataclasses import dataclass, field
+from pathlib import Path
 from typing import Any, Optional
 
 from .kernels import COUNT_GEMM_PATHS  # kernels imports torch only inside its functions
@@ -237,6 +238,9 @@ class Config:
         need(self.shortlist_prescore in PRESCORES, "shortlist_prescore", f"must be one of {', '.join(PRESCORES)}")
         need(self.features in FEATURES, "features", f"must be one of {', '.join(FEATURES)}")
         need(isinstance(self.descriptor_weights, str), "descriptor_weights", "must be a file path (empty = shipped)")
+        if self.features != "fpfh" and self.descriptor_weights:
+            need(Path(self.descriptor_weights).is_file(), "descriptor_weights",
+                 f"file not found: {self.descriptor_weights}")
         need(self.count_gemm in COUNT_GEMM_PATHS, "count_gemm", f"must be one of {', '.join(COUNT_GEMM_PATHS)}")
         need(isinstance(self.calibration, str), "calibration", "must be auto, none or a trust-head file")
         need(0.0 < self.delta <= 1.0, "delta", "must be in (0, 1]")

@@ -83,6 +83,10 @@ def test_features_parameter_is_validated():
 def test_missing_descriptor_weights_is_a_clear_error(tmp_path):
     with pytest.raises(Exception, match="descriptor weights not found"):
         descriptor.LearnedDescriptor(str(tmp_path / "none.pt"))
+    # the parameter is refused when it is set, not at the first registration
+    with pytest.raises(ConfigError, match="descriptor_weights: file not found"):
+        preset("indoor", features="learned", descriptor_weights=str(tmp_path / "none.pt"))
+    assert preset("indoor", descriptor_weights=str(tmp_path / "none.pt")).features == "fpfh"   # unused: not checked
 
 
 def test_indexed_forward_equals_the_training_forward():
