@@ -403,6 +403,35 @@ class TestSynchronized:
         assert set(queued) <= {"0", "1"}
         assert {"last_latency_ms", "time_total_ms", "pairs_processed", "pairs_failed"} <= set(d)
 
+    def test_learned_features_at_run_time(self, sync_node, real):
+        """``features: learned`` set through the parameter service registers the real pair; a descriptor
+        file that does not exist is refused with its name; FPFH comes back the same way."""
+        from rclpy.parameter import Parameter
+
+        node, client = sync_node
+        params = client.parameters()
+
+        def set_(**kv):
+            return client.call(params.set_parameters([Parameter(k, value=v) for k, v in kv.items()])).results
+
+        assert rh.wait_until(lambda: client.last_diag().get("busy") == "0", 60.0)
+        req = [Parameter("features", value="learned"), Parameter("descriptor_weights", value="/nonexistent/d.pt")]
+        r = client.call(params.set_parameters_atomically(req)).result
+        assert not r.successful and "d.pt" in r.reason, r.reason
+        (r,) = set_(features="learned")
+        assert r.successful, r.reason
+        src, T_gt = _moved_source(real, seed=7)
+        st = rh.stamp(900)
+        n0 = client.n_results()
+        client.publish_pair(rh.cloud_msg(src, "camera", st), rh.cloud_msg(real[1], "map", st))
+        client.wait_results(n0 + 1)
+        assert client.failures[-1] is False, node.log()
+        _assert_pose(client.transforms[-1], T_gt, st)
+        # the learned descriptor did run: its stage is timed on /diagnostics
+        assert rh.wait_until(lambda: "time_descriptor_ms" in client.last_diag(), 10.0), client.last_diag()
+        (r,) = set_(features="fpfh")
+        assert r.successful and node.alive()
+
 
 @pytest.fixture(scope="class")
 def latest_node(real, ros_context):
