@@ -405,7 +405,8 @@ class TestSynchronized:
 
     def test_learned_features_at_run_time(self, sync_node, real):
         """``features: learned`` set through the parameter service registers the real pair; a descriptor
-        file that does not exist is refused with its name; FPFH comes back the same way."""
+        file that does not exist is refused with its name; FPFH comes back the same way.
+        """
         from rclpy.parameter import Parameter
 
         node, client = sync_node
