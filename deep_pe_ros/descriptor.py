@@ -119,22 +119,34 @@ class LearnedDescriptor:
 
     def __init__(self, path: Optional[str] = None, device: str = "cpu"):
         torch = _torch()
-        from .devices import resolve_device
 
         path = Path(path) if path else DEFAULT_WEIGHTS
         if not path.is_file():
             raise CloudError(f"descriptor weights not found: {path}")
         blob = torch.load(path, map_location="cpu", weights_only=True)
         meta = blob["meta"]
-        self.k = int(meta["k"])
-        self.radius_factor = float(meta["radius_factor"])
-        self.dim = int(meta["dim"])
-        self.net = build_network(self.dim, int(meta["width"]))
-        self.net.load_state_dict(blob["state"])
-        self.net.eval()
-        self.device = resolve_device(device)
-        self.net.to(self.device)
+        net = build_network(int(meta["dim"]), int(meta["width"]))
+        net.load_state_dict(blob["state"])
+        self._setup(net, int(meta["k"]), float(meta["radius_factor"]), device)
         self.path = str(path)
+
+    @classmethod
+    def from_network(cls, net, k: int, radius_factor: float, device: str = "cpu") -> "LearnedDescriptor":
+        """A network in training, described exactly as the shipped file will be (the training script's
+        validation).
+        """
+        self = cls.__new__(cls)
+        self._setup(net, k, radius_factor, device)
+        self.path = ""
+        return self
+
+    def _setup(self, net, k: int, radius_factor: float, device: str) -> None:
+        from .devices import resolve_device
+
+        self.k, self.radius_factor = int(k), float(radius_factor)
+        self.dim = int(net.head[-1].out_features)
+        self.device = resolve_device(device)
+        self.net = net.eval().to(self.device)
 
     def describe(self, xyz: np.ndarray, normals: np.ndarray, fpfh: np.ndarray, voxel: float,
                  rows: Optional[np.ndarray] = None, chunk: int = 0) -> np.ndarray:

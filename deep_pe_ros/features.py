@@ -80,17 +80,15 @@ def describe_learned(f: Features, config, rows: Optional[np.ndarray] = None) -> 
     Only the rows that matching reads are described: the source's seeded subset, every target keypoint.
     A target reused from an earlier pair keeps its descriptors.
     """
-    if f.desc is not None and rows is None and f.memo.get("desc_rows") == "all":
+    if rows is None and f.memo.get("desc_all"):
         return
     from . import descriptor
 
     model = descriptor.get(config.descriptor_weights, config.device)
     d = model.describe(f.xyz, f.normals, f.fpfh, f.voxel_size, rows)
-    if rows is None:
-        f.desc = d
-        f.memo["desc_rows"] = "all"
-    else:
+    if rows is not None:
         full = np.zeros((len(f), model.dim), np.float32)
         full[rows] = d
-        f.desc = full
-        f.memo["desc_rows"] = "some"
+        d = full
+    f.desc = d
+    f.memo["desc_all"] = rows is None

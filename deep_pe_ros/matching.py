@@ -50,16 +50,14 @@ def source_rows(n_src: int, max_correspondences: int, seed: int) -> np.ndarray:
     return np.sort(np.random.default_rng(seed).choice(n_src, max_correspondences, replace=False))
 
 
-def _with_descriptor(f: Features, descriptor: str) -> Features:
-    """``f`` whose ``match_desc`` is the named descriptor (a shallow view, nothing copied)."""
-    import dataclasses
-
+def _rows(f: Features, descriptor: str) -> np.ndarray:
+    """The descriptor rows of ``f`` that matching compares: its FPFH, or its learned descriptor."""
     if descriptor == "fpfh":
-        return dataclasses.replace(f, desc=None) if f.desc is not None else f
+        return f.fpfh
     if descriptor == "learned":
         if f.desc is None:
             raise ValueError("matching: the learned descriptor was not computed for these features")
-        return f
+        return f.desc
     raise ValueError(f"matching: unknown descriptor {descriptor!r}")
 
 
@@ -76,13 +74,6 @@ def union(a: Correspondences, b: Correspondences) -> Correspondences:
     return Correspondences(src_idx=cat(a.src_idx, b.src_idx), tgt_idx=cat(a.tgt_idx, b.tgt_idx), P=cat(a.P, b.P),
                            Q=cat(a.Q, b.Q), fdist=cat(a.fdist, b.fdist), knn_idx=cat(a.knn_idx, b.knn_idx),
                            knn_dist=cat(a.knn_dist, b.knn_dist))
-
-
-def rows_matched(n_src: int, max_correspondences: int, mutual: bool, selection: str, seed: int):
-    """The source rows ``match`` will read (None = every row): what a learned descriptor must describe."""
-    if selection == "uniform" and not mutual:
-        return source_rows(n_src, max_correspondences, seed)
-    return None
 
 
 SELECTIONS = ("uniform", "ratio", "twoway", "spread", "twoway_spread")
@@ -116,7 +107,7 @@ def _keep_by_evidence(xyz: np.ndarray, ratio: np.ndarray, n: int, spread: bool, 
 
 def match(source: Features, target: Features, max_correspondences: int = 2500, mutual: bool = False,
           k_rel: int = 0, seed: int = 0, selection: str = "uniform", device: str = "cpu",
-          descriptor: str = "auto") -> Correspondences:
+          descriptor: str = "fpfh") -> Correspondences:
     """Nearest target descriptor for every source keypoint (many-to-one allowed, as SC2-PCR does).
 
     With ``mutual`` only pairs that are each other's nearest neighbour survive. Above
@@ -125,11 +116,10 @@ def match(source: Features, target: Features, max_correspondences: int = 2500, m
     lowest feature-distance ratio to the second-best match; ``twoway`` = target→source matches join the
     source→target ones before the ratio ranking; ``spread`` / ``twoway_spread`` rank within spatial
     cells first. ``k_rel`` > 0 also keeps each source keypoint's k_rel feature neighbours for FS-TCD.
-    ``device``: where the descriptor GEMMs run (``cpu``, ``cuda``, ``auto``). ``descriptor``: ``fpfh``,
-    ``learned`` (``Features.desc``) or ``auto`` (the learned one when the features carry it).
+    ``device``: where the descriptor GEMMs run (``cpu``, ``cuda``, ``auto``). ``descriptor``: ``fpfh`` or
+    ``learned`` (``Features.desc``).
     """
-    if descriptor != "auto":
-        source, target = _with_descriptor(source, descriptor), _with_descriptor(target, descriptor)
+    src_desc, tgt_desc = _rows(source, descriptor), _rows(target, descriptor)
     if selection not in SELECTIONS:
         raise ValueError(f"correspondence_selection: unknown {selection!r} (use {', '.join(SELECTIONS)})")
     n_src = len(source)
@@ -137,19 +127,19 @@ def match(source: Features, target: Features, max_correspondences: int = 2500, m
         # The seeded uniform subset does not depend on the matches, so draw it first and match only
         # the rows that are kept (the same rows and matches as matching all, then sampling).
         rows = source_rows(n_src, max_correspondences, seed)
-        idx, dist = _knn(source.match_desc[rows], target.match_desc, max(1, k_rel), device=device)
+        idx, dist = _knn(src_desc[rows], tgt_desc, max(1, k_rel), device=device)
         return Correspondences(src_idx=rows, tgt_idx=idx[:, 0].copy(), P=source.xyz[rows], Q=target.xyz[idx[:, 0]],
                                fdist=dist[:, 0].copy(), knn_idx=idx if k_rel else None,
                                knn_dist=dist if k_rel else None)
     k = max(2 if selection != "uniform" else 1, k_rel)
-    idx, dist = _knn(source.match_desc, target.match_desc, k, device=device)
+    idx, dist = _knn(src_desc, tgt_desc, k, device=device)
     src = np.arange(n_src, dtype=np.int64)
     tgt = idx[:, 0].copy()
     fd = dist[:, 0].copy()
     ratio = dist[:, 0] / np.maximum(dist[:, 1], 1e-6) if idx.shape[1] > 1 else np.zeros(len(src), np.float32)
     two = selection.startswith("twoway")
     if mutual or two:
-        back, bdist = _knn(target.match_desc, source.match_desc, 2 if two else 1, device=device)
+        back, bdist = _knn(tgt_desc, src_desc, 2 if two else 1, device=device)
     if mutual:
         keep = back[tgt, 0] == src
         src, tgt, fd, ratio = src[keep], tgt[keep], fd[keep], ratio[keep]

@@ -49,7 +49,7 @@ class Prepared:
     candidates: Candidates
     cc: np.ndarray
     timings_ms: Dict[str, float] = field(default_factory=dict)
-    msac: Optional[np.ndarray] = None      # MSAC score of every candidate (shortlist_prescore msac)
+    msac: Optional[np.ndarray] = None      # MSAC score of every candidate, once asked for (msac_of)
     num_hypotheses: int = 0
     source_errors: Dict[str, str] = field(default_factory=dict)   # a candidate source that raised on this pair
 
@@ -76,8 +76,9 @@ def prepare(source: CloudLike, target: CloudLike, config: Config, hypotheses: Op
     if config.features != "fpfh":
         t0 = time.perf_counter()
         feat.describe_learned(ft, config)
-        feat.describe_learned(fs, config, matching.rows_matched(len(fs), config.max_correspondences, config.mutual,
-                                                                "uniform", config.seed))
+        # the source rows uniform matching reads (mutual matching reads every row)
+        rows = None if config.mutual else matching.source_rows(len(fs), config.max_correspondences, config.seed)
+        feat.describe_learned(fs, config, rows)
         timings["descriptor"] = _ms(t0)
     t0 = time.perf_counter()
     k_rel = config.fs_tcd_k_rel if (need_knn or config.evaluator == "fs_tcd") else 0
@@ -95,19 +96,24 @@ def prepare(source: CloudLike, target: CloudLike, config: Config, hypotheses: Op
         n_kept += len(hyp)
         cands = cands.concat(hyp)
     ctx = PairContext(source=fs, target=ft, corr=corr, config=config, source_cloud=src, target_cloud=tgt)
-    if len(cands):
-        res = ctx.residuals(cands)
-        cc = correspondence_count(res, config.inlier_threshold)
-        msac = msac_score(res, config.inlier_threshold)
-    else:
-        cc = msac = np.zeros(0)
+    cc = correspondence_count(ctx.residuals(cands), config.inlier_threshold) if len(cands) else np.zeros(0)
     return Prepared(ctx=ctx, candidates=cands, cc=cc, timings_ms=timings, num_hypotheses=n_kept,
-                    source_errors=gen.errors, msac=msac)
+                    source_errors=gen.errors)
 
 
 def msac_score(res: np.ndarray, tau: float) -> np.ndarray:
     """Σ max(0, 1 − (r/τ)²) over the correspondences: a count that prefers tighter inliers."""
     return np.clip(1.0 - (res / tau) ** 2, 0.0, None).sum(axis=1)
+
+
+def msac_of(prep: Prepared) -> np.ndarray:
+    """The candidates' MSAC scores, computed on first use (only the ``msac`` pre-score and the cue
+    collection need them, so the default CC shortlist does not pay for a second S×N pass).
+    """
+    if prep.msac is None:
+        cands, cfg = prep.candidates, prep.ctx.config
+        prep.msac = msac_score(prep.ctx.residuals(cands), cfg.inlier_threshold) if len(cands) else np.zeros(0)
+    return prep.msac
 
 
 NMS_DEG = 5.0          # pose NMS: two candidates within 5° and 3 voxels are the same pose for the shortlist
@@ -159,7 +165,8 @@ def shortlist_of(prep: Prepared, config: Optional[Config] = None, num_hypotheses
     """``shortlist`` of a prepared pair (its own config unless one is given)."""
     cfg = config or prep.ctx.config
     n = prep.num_hypotheses if num_hypotheses is None else num_hypotheses
-    return shortlist(prep.cc, cfg, n, getattr(prep, "msac", None), prep.candidates)
+    msac = msac_of(prep) if cfg.shortlist_prescore == "msac" else None
+    return shortlist(prep.cc, cfg, n, msac, prep.candidates)
 
 
 def select(prep: Prepared, evaluator: Evaluator, config: Optional[Config] = None) -> Result:

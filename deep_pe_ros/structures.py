@@ -44,11 +44,6 @@ class Features:
     def __len__(self) -> int:
         return int(self.xyz.shape[0])
 
-    @property
-    def match_desc(self) -> np.ndarray:
-        """The rows matching compares: the learned descriptor when there is one, else the FPFH."""
-        return self.fpfh if self.desc is None else self.desc
-
 
 @dataclass
 class Correspondences:

@@ -18,10 +18,10 @@ from pathlib import Path
 import numpy as np
 from tqdm import tqdm
 
-from deep_pe_ros.config import preset
+from deep_pe_ros.config import FEATURES, preset
 from deep_pe_ros.evaluators import get_evaluator
 from deep_pe_ros.metrics import is_success
-from deep_pe_ros.pipeline import prepare, shortlist_of
+from deep_pe_ros.pipeline import msac_of, prepare, shortlist_of
 from deep_pe_ros.structures import Cloud
 from deep_pe_ros.tools.data import load_pair
 from deep_pe_ros.tools.data.store import pair_paths
@@ -35,7 +35,7 @@ def main(argv=None) -> int:
     ap.add_argument("--limit", type=int)
     ap.add_argument("--max-correspondences", type=int, help="override the presets' correspondence cap")
     ap.add_argument("--no-sensor", action="store_true")
-    ap.add_argument("--features", choices=("fpfh", "learned", "fpfh+learned"), default=None,
+    ap.add_argument("--features", choices=FEATURES, default=None,
                     help="matching descriptor (default: the preset's)")
     args = ap.parse_args(argv)
     warnings.simplefilter("ignore")
@@ -65,7 +65,7 @@ def main(argv=None) -> int:
         conf = ev.score(c, prep.ctx).confidence if n else np.zeros(0)
         ok = is_success(c.T, p["T"], kind, voxel=cfg.voxel_size) if n else np.zeros(0, bool)
         sl = shortlist_of(prep, cfg, 0) if n else np.zeros(0, np.int64)
-        msac = prep.msac
+        msac = msac_of(prep)
         out.parent.mkdir(parents=True, exist_ok=True)
         np.savez(out, R=c.R, t=c.t, cc=prep.cc, msac=msac, conf=conf, ok=ok, shortlist=sl, T_gt=p["T"],
                  N=len(prep.ctx.corr), kind=kind, voxel=cfg.voxel_size, overlap=p["overlap"],

@@ -31,6 +31,7 @@ from deep_pe_ros.confidence import (
     head_path_for,
 )
 from deep_pe_ros.metrics import expected_calibration_error
+from deep_pe_ros.tools.data.store import refuse_real
 
 NO_OVERLAP = 0.05
 
@@ -92,9 +93,7 @@ def main(argv=None) -> int:
     ap.add_argument("--support-deg", type=float, default=10.0)
     ap.add_argument("--support-voxels", type=float, default=6.0)
     args = ap.parse_args(argv)
-    for d in (args.select or []) + args.calibrate:
-        if "real" in Path(d).resolve().as_posix().split("/"):
-            raise SystemExit(f"fit: {d} looks like real data; fit on generated sets only")
+    refuse_real((args.select or []) + args.calibrate, "fit")
     cal_pairs = load_cues(args.calibrate)
     head = TrustHead(select_w=np.zeros(len(SELECT_FEATURES)), cal_w=np.zeros(len(CALIBRATION_FEATURES)),
                      cal_b=0.0, support_deg=args.support_deg, support_voxels=args.support_voxels)

@@ -36,7 +36,7 @@ from deep_pe_ros.metrics import expected_calibration_error, is_success
 from deep_pe_ros.pipeline import Pipeline
 from deep_pe_ros.structures import Cloud
 from deep_pe_ros.tools.data import load_pair
-from deep_pe_ros.tools.data.store import pair_paths
+from deep_pe_ros.tools.data.store import pair_paths, refuse_real
 
 NO_OVERLAP = 0.05
 
@@ -99,9 +99,7 @@ def main(argv=None) -> int:
     ap.add_argument("--passes", type=int, default=2, help="fit, then register again with the fitted stage "
                     "choosing and refit, this many times in all (default 2)")
     args = ap.parse_args(argv)
-    for d in args.data:
-        if "real" in Path(d).resolve().as_posix().split("/"):
-            raise SystemExit(f"fit_visibility: {d} looks like real data; fit on generated sets only")
+    refuse_real(args.data, "fit_visibility")
     warnings.simplefilter("ignore")
     head = TrustHead.load(args.head)
     head.vis_w = None                           # pass 1: the head's own choice, no stage

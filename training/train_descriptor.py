@@ -23,15 +23,9 @@ from pathlib import Path
 
 import numpy as np
 
-from deep_pe_ros import descriptor, features
+from deep_pe_ros import descriptor, features, matching
 from deep_pe_ros.config import preset
-from deep_pe_ros.tools.data.store import load_pair, pair_paths
-
-
-def _real_guard(paths):
-    for p in paths:
-        if "real" in Path(p).resolve().parts:
-            sys.exit(f"train_descriptor: refusing real data ({p}); the real sets are for choosing, never fitting")
+from deep_pe_ros.tools.data.store import load_pair, pair_paths, refuse_real
 
 
 def _features(points, kind, voxel):
@@ -109,20 +103,9 @@ def _val_pairs(paths):
         voxel = float(pair["voxel"])
         fs, cfg = _features(pair["src"], pair["kind"], voxel)
         ft, _ = _features(pair["tgt"], pair["kind"], voxel)
-        rows = np.arange(len(fs))
-        if len(fs) > cfg.max_correspondences:
-            rows = np.sort(np.random.default_rng(cfg.seed).choice(len(fs), cfg.max_correspondences, replace=False))
+        rows = matching.source_rows(len(fs), cfg.max_correspondences, cfg.seed)
         out.append((fs, ft, rows, pair["T"], cfg.inlier_threshold, voxel))
     return out
-
-
-def _describe(net, f, rows, k, radius_factor, voxel):
-    import torch
-
-    x, m = descriptor.patch_inputs(f.xyz, f.normals, f.fpfh, voxel, rows, k, radius_factor)
-    c = f.fpfh if rows is None else f.fpfh[rows]
-    with torch.no_grad():
-        return net(torch.from_numpy(x), torch.from_numpy(m), torch.from_numpy(np.ascontiguousarray(c))).numpy()
 
 
 def inlier_ratios(net, val, k, radius_factor):
@@ -132,12 +115,14 @@ def inlier_ratios(net, val, k, radius_factor):
     """
     from scipy.spatial import cKDTree
 
+    model = None if net is None else descriptor.LearnedDescriptor.from_network(net, k, radius_factor)
     ratios, recalls = [], []
     for fs, ft, rows, T, thr, voxel in val:
-        if net is None:
+        if model is None:
             a, b = fs.fpfh[rows], ft.fpfh
         else:
-            a, b = _describe(net, fs, rows, k, radius_factor, voxel), _describe(net, ft, None, k, radius_factor, voxel)
+            a = model.describe(fs.xyz, fs.normals, fs.fpfh, voxel, rows)
+            b = model.describe(ft.xyz, ft.normals, ft.fpfh, voxel)
         j = np.argmax(a @ b.T, axis=1)
         P = fs.xyz[rows] @ T[:3, :3].T + T[:3, 3]
         hit = np.linalg.norm(P - ft.xyz[j], axis=1) < thr
@@ -172,7 +157,7 @@ def main(argv=None) -> int:
 
     train_paths = [p for d in args.train for p in pair_paths(d)]
     val_paths = [p for d in args.val for p in pair_paths(d)[:args.val_limit]]
-    _real_guard(train_paths + val_paths)
+    refuse_real(train_paths + val_paths, "train_descriptor")
     cache = Path(args.cache)
     cache.mkdir(parents=True, exist_ok=True)
     torch.manual_seed(args.seed)
@@ -181,7 +166,7 @@ def main(argv=None) -> int:
     base = inlier_ratios(None, val, args.k, args.radius_factor)
     print(f"{len(items)} training pair versions; val FPFH: inlier ratio {base[0]:.4f}, overlap recall {base[1]:.4f}",
           flush=True)
-    net = build = descriptor.build_network(args.dim, args.width)
+    net = descriptor.build_network(args.dim, args.width)
     opt = torch.optim.Adam(net.parameters(), lr=args.lr)
     steps = args.epochs * ((len(items) + args.batch - 1) // args.batch)
     sched = torch.optim.lr_scheduler.OneCycleLR(opt, max_lr=args.lr, total_steps=steps, pct_start=0.1)
@@ -226,7 +211,7 @@ def main(argv=None) -> int:
                     "val_fpfh_inlier_ratio": base[0], "val_fpfh_overlap_recall": base[1],
                     "train": [str(d) for d in args.train], "val": [str(d) for d in args.val],
                     "args": vars(args)}
-            torch.save({"state": build.state_dict(), "meta": meta}, args.out)
+            torch.save({"state": net.state_dict(), "meta": meta}, args.out)
     print(f"kept epoch {meta['epoch']}: val inlier ratio {meta['val_inlier_ratio']:.4f} (FPFH {base[0]:.4f}), "
           f"overlap recall {meta['val_overlap_recall']:.4f} (FPFH {base[1]:.4f}) -> {args.out}")
     return 0

@@ -7,8 +7,8 @@ and how often the raw network's favourite in the shortlist is correct. Rules:
 
 * ``cc@δ``: the shipped rule, the top ⌈δ·|H|⌉ by correspondence count;
 * ``msac@δ``: the same by the truncated quadratic (MSAC) sum;
-* ``nms@δ``: CC order, but a candidate within ``--nms-deg`` / ``--nms-voxels`` of a better-counted one
-  waits until every distinct pose is in (pose NMS);
+* ``nms@δ``: CC order, but a candidate within 5° and 3 voxels of a better-counted one waits until every
+  distinct pose is in (pose NMS);
 * ``flat@δ``: δ grows with the flatness of the counts: every candidate whose CC is at least ``--flat``
   of the ⌈δ·|H|⌉-th one's joins.
 
@@ -19,53 +19,35 @@ and how often the raw network's favourite in the shortlist is correct. Rules:
 from __future__ import annotations
 
 import argparse
-import math
 from pathlib import Path
 
 import numpy as np
 
-from deep_pe_ros.pipeline import nms_order
+from deep_pe_ros.config import preset
+from deep_pe_ros.pipeline import shortlist
+from deep_pe_ros.structures import Candidates
 
 BINS = ((0.0, 0.10, "< 10 %"), (0.10, 0.30, "10–30 %"), (0.30, 1.01, "> 30 %"))
+RULES = ("cc", "msac", "nms", "flat")
 
 
-def size(n: int, delta: float) -> int:
-    return max(1, min(n, int(math.ceil(delta * n - 1e-9)))) if n else 0
-
-
-def rules(args):
-    out = []
-    for d in args.deltas:
-        out.append((f"cc@{d}", "cc", d))
-        out.append((f"msac@{d}", "msac", d))
-        out.append((f"nms@{d}", "nms", d))
-        out.append((f"flat@{d}", "flat", d))
-    return out
-
-
-def keep(z, rule, delta, args):
+def keep(z, rule, delta, flat):
+    """The shortlist of one pair's cues: the pipeline's own (``shortlist_prescore`` = rule), or ``flat``."""
     cc = z["cc"]
-    n = len(cc)
-    if rule == "cc":
-        return np.argsort(-cc, kind="stable")[:size(n, delta)]
-    if rule == "msac":
-        return np.argsort(-z["msac"], kind="stable")[:size(n, delta)]
-    if rule == "nms":
-        return nms_order(cc, z["R"], z["t"], args.nms_deg, args.nms_voxels * float(z["voxel"]))[:size(n, delta)]
+    prescore = "cc" if rule == "flat" else rule
+    cfg = preset("indoor", voxel_size=float(z["voxel"]), delta=delta, shortlist_prescore=prescore)
     if rule == "flat":
         order = np.argsort(-cc, kind="stable")
-        m = size(n, delta)
-        cut = cc[order[m - 1]]
-        return order[:max(m, int((cc >= args.flat * cut).sum()))]
-    raise ValueError(rule)
+        m = cfg.shortlist_size(len(cc))
+        return order[:max(m, int((cc >= flat * cc[order[m - 1]]).sum()))]
+    cands = Candidates(R=z["R"], t=z["t"], seeds=np.zeros(len(cc), np.int64))
+    return shortlist(cc, cfg, msac=z["msac"], candidates=cands)
 
 
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("cues", nargs="+", help="cue folders of training/collect.py (one per set)")
     ap.add_argument("--deltas", type=lambda s: [float(x) for x in s.split(",")], default=[0.2, 0.4, 0.6, 1.0])
-    ap.add_argument("--nms-deg", type=float, default=5.0)
-    ap.add_argument("--nms-voxels", type=float, default=3.0)
     ap.add_argument("--flat", type=float, default=0.9)
     ap.add_argument("--out", help="write the Markdown here too")
     args = ap.parse_args(argv)
@@ -79,10 +61,10 @@ def main(argv=None) -> int:
             if not sub:
                 continue
             oracle = np.mean([z["ok"].any() for z in sub])
-            for name, rule, delta in rules(args):
+            for name, rule, delta in [(f"{r}@{d}", r, d) for d in args.deltas for r in RULES]:
                 kept, sizes, fav = [], [], []
                 for z in sub:
-                    sl = keep(z, rule, delta, args)
+                    sl = keep(z, rule, delta, args.flat)
                     kept.append(bool(z["ok"][sl].any()))
                     sizes.append(len(sl))
                     fav.append(bool(z["ok"][sl[np.argmax(z["conf"][sl])]]))

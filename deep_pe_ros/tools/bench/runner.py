@@ -19,7 +19,7 @@ from typing import Dict, List, Optional
 import numpy as np
 
 from ... import icp
-from ...config import EVALUATORS, preset
+from ...config import EVALUATORS, FEATURES, preset
 from ...evaluators import EvaluatorUnavailable, get_evaluator
 from ...metrics import inlier_ratio, is_success, pose_errors
 from ...pipeline import prepare, select, shortlist_of
@@ -65,9 +65,13 @@ class BenchOptions:
         """Digest of the shipped weights and trust heads and of every file an extra row names: records
         made with other models (retrained weights, a refitted head) are not resumed as if they were these.
         """
+        from ...descriptor import DEFAULT_WEIGHTS as DESCRIPTOR
         from ...model.weights import WEIGHTS_DIR
 
-        files = sorted(WEIGHTS_DIR.glob("*.pt")) + sorted(WEIGHTS_DIR.glob("*.trust.json"))
+        # the learned descriptor only counts for a run that matches with it (no preset does by default)
+        uses_descriptor = bool(self.features) and self.features != "fpfh"
+        files = [f for f in sorted(WEIGHTS_DIR.glob("*.pt")) if uses_descriptor or f.name != DESCRIPTOR.name]
+        files += sorted(WEIGHTS_DIR.glob("*.trust.json"))
         for spec in self.extra_weights.values():
             for part in spec.split("@"):                      # FILE@HEAD, each one file or PRESET:FILE,...
                 table = _preset_table(part)
@@ -368,7 +372,7 @@ def add_cli(subparsers) -> None:
                         "preset: object:W.pt) and optionally another trust head (auto, none, a .trust.json file, "
                         "or one per preset: indoor:A.json,outdoor:B.json), e.g. raw=W.pt@none; repeatable")
     p.add_argument("--max-correspondences", type=int, help="override the presets' correspondence cap")
-    p.add_argument("--features", choices=("fpfh", "learned", "fpfh+learned"),
+    p.add_argument("--features", choices=FEATURES,
                    help="matching descriptor for every preset (default: each preset's own)")
     p.add_argument("--no-sensor", action="store_true",
                    help="ignore the sensor recorded in the pair files (fsv unavailable, no visibility channel)")

@@ -69,6 +69,15 @@ def load_pair(path: PathLike, data: Optional[bytes] = None) -> dict:
         }
 
 
+def refuse_real(paths, tool: str) -> None:
+    """Exit (SystemExit, one line) when a path lies under a ``real`` folder: fitting scripts take
+    generated data only; the real sets are for choosing between variants, never for fitting.
+    """
+    for d in paths:
+        if "real" in Path(d).resolve().as_posix().split("/"):
+            raise SystemExit(f"{tool}: {d} looks like real data; fit on generated sets only")
+
+
 def pair_paths(directory: PathLike, pattern: str = "pair_*.npz") -> list:
     """Pair files of a directory in manifest order (or sorted ``pattern`` matches without a manifest)."""
     directory = Path(directory)
