@@ -84,11 +84,13 @@ fi
 vis_bench() {  # OUT ARGS...
   local out=$1; shift
   fresh "$out"
-  $D bench --data $TEST --evaluators cc --peers "" --deltas 0.4 --lambdas 0.3,0.5,0.7 "$@" --out "$out"
+  $D bench --data $TEST --evaluators cc --peers "" --deltas 0.4 --lambdas 0.3,0.5,0.7 --features fpfh "$@" --out "$out"
 }
+# --features fpfh: the visibility models were compared on FPFH candidates on every set (before the outdoor
+# preset's learned descriptor, 2026-12-22)
 if want visibility; then
   fresh benchmarks/visibility
-  $D bench --data $TEST --evaluators cc,fsv,deep_pe --peers "" --deltas 0.4 --lambdas 0.3,0.5,0.7 \
+  $D bench --data $TEST --evaluators cc,fsv,deep_pe --peers "" --deltas 0.4 --lambdas 0.3,0.5,0.7 --features fpfh \
       --extra-weights deep_pe_plain_ft4=runs/ft_plain_4ep.pt --extra-weights deep_pe_visibility_ft4=runs/ft_vis_4ep.pt \
       --out benchmarks/visibility
   R=benchmarks/visibility/replication

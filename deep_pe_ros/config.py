@@ -325,10 +325,14 @@ def preset(name: str = "indoor", **overrides: Any) -> Config:
     elif name == "outdoor":
         # KITTI-style: 1.2 m IRLS threshold (= 4 voxels), wider NMS, bigger consensus sets, 20 power
         # iterations (SC2-PCR's final KITTI configuration); keypoints are capped before matching.
-        # candidate_sources stays sc2pcr: sc2pcr_r3 gained 3 of 110 generated pairs and no real one for
-        # +40 % time (benchmarks/sources, docs/design.md); kiss_matcher and ransac gained nothing there.
+        # candidate_sources stays sc2pcr: with the learned descriptor sc2pcr_r3 gained 1 of 110 generated
+        # pairs and no real one for +40 % time (benchmarks/sources, docs/design.md); kiss_matcher and
+        # ransac gained nothing there.
+        # features learned: on generated revisits (5-30 m) a correct candidate in 70 vs 60 % of the pairs,
+        # the dev LiDAR inlier ratio 4.4 vs 1.9 %, for ~1.3x the time (benchmarks/features).
         cfg = Config(preset="outdoor", voxel_size=0.30, refine_factor=4.0, nms_radius_factor=2.0,
-                     k1=40, k2=30, n_pow=20, max_keypoints=8000, d_thr_factor=2.0, max_violation=0.10)
+                     k1=40, k2=30, n_pow=20, max_keypoints=8000, d_thr_factor=2.0, max_violation=0.10,
+                     features="learned")
     elif name == "object":
         # Every threshold is a multiple of the voxel, so an object scan is the indoor pipeline at 2 mm.
         # (free_space_screen + parallel_scanner_fallback: measured on the real dev set, not taken; see

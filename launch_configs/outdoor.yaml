@@ -12,7 +12,7 @@ register_node:
     t: 0.0                    # m, Deep-PE neighbour threshold; 0 = 2 x voxel_size
     lambda: 0.5               # confidence below this = failure
     max_correspondences: 2500
-    features: fpfh            # matching descriptor: fpfh | learned | fpfh+learned (docs/design.md)
+    features: learned         # matching descriptor: fpfh | learned | fpfh+learned (docs/design.md)
     descriptor_weights: ""    # "" = the shipped learned descriptor
     candidate_sources: sc2pcr  # sc2pcr first, then any of sc2pcr_r3, ransac, kiss_matcher (docs/design.md)
     icp_iters: 20             # final point-to-plane ICP of the chosen pose (0 = off)

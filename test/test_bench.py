@@ -311,6 +311,13 @@ def test_resume_signature_follows_the_models(tmp_path):
     assert BenchOptions(data=[], out=str(tmp_path)).signature() != a
 
 
+def test_resume_digest_counts_the_descriptor_when_a_run_matches_with_it(tmp_path):
+    """The outdoor preset matches with the learned descriptor: a default run depends on its weights file."""
+    digest = {f: BenchOptions(data=[], out=str(tmp_path), features=f).models_digest()
+              for f in (None, "fpfh", "learned")}
+    assert digest[None] == digest["learned"] != digest["fpfh"]
+
+
 def test_a_pair_that_the_final_icp_registers_without_a_correct_candidate_is_a_correct_answer(tmp_path):
     """No correct candidate, but a correct published pose: flagging it would be a false alarm."""
     rescued = _record("F", False, {"deep_pe": _method(True, 0.9), "cc": _method(True)})

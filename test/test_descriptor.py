@@ -69,7 +69,7 @@ def test_learned_features_describe_only_the_matched_source_rows():
     assert (np.linalg.norm(ft.desc, axis=1) > 0).all()
     assert np.array_equal(prep.ctx.corr.src_idx, rows)
     assert "descriptor" in prep.timings_ms
-    # FPFH stays the default, and its correspondences are those of the FPFH rows
+    # with FPFH (the indoor preset's), no descriptor is computed
     plain = prepare(Cloud(src), Cloud(tgt), cfg.replace(features="fpfh"))
     assert plain.ctx.source.desc is None and "descriptor" not in plain.timings_ms
 
@@ -77,7 +77,8 @@ def test_learned_features_describe_only_the_matched_source_rows():
 def test_features_parameter_is_validated():
     with pytest.raises(ConfigError, match="features"):
         preset("indoor", features="sift")
-    assert preset("outdoor").features in ("fpfh", "learned")
+    # the presets' choice (benchmarks/features): learned for LiDAR, FPFH for rooms and objects
+    assert [preset(n).features for n in ("indoor", "object", "outdoor")] == ["fpfh", "fpfh", "learned"]
 
 
 def test_missing_descriptor_weights_is_a_clear_error(tmp_path):

@@ -123,8 +123,8 @@ if want heads; then
   $K --head deep_pe_ros/weights/deep_pe_outdoor.trust.json $R/val_outdoor_outdoor $R/val_outdoor_outdoor_lo
 fi
 
-# --- descriptor: deep_pe_ros/weights/descriptor.pt, the learned matching descriptor (features: learned; not a
-#     preset's default: benchmarks/features). Its own generated sets (train seeds 20000 +, val seeds 20000 + of
+# --- descriptor: deep_pe_ros/weights/descriptor.pt, the learned matching descriptor (features: learned; the
+#     outdoor preset's: benchmarks/features). Its own generated sets (train seeds 20000 +, val seeds 20000 + of
 #     the val split), every world kind; the epoch kept is the one that matches the most val counterparts.
 if want descriptor; then
   $G --kind object --split train --pairs 120 --bin any --seed 20000 --out datasets/train_desc/object

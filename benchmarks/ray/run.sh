@@ -10,21 +10,24 @@ set -euo pipefail
 cd "$(dirname "$0")/../.."
 D=.venv/bin/deep-pe
 DATA="datasets/test/indoor_hi datasets/test/indoor_lo datasets/test/outdoor"
+# FPFH on every set: the committed runs predate the outdoor preset's learned descriptor (2026-12-22), and
+# what they compare (workers 2 against serial) does not depend on the descriptor
+F="--features fpfh"
 OUT=${OUT:-runs/ray_bench}     # run 1: runs/ray_bench, run 2: OUT=runs/ray_bench_quiet
 mkdir -p "$OUT"
 rm -rf "$OUT/serial" "$OUT/ray2" "$OUT/serial_1thread" "$OUT/kiss_a" "$OUT/kiss_b"
 uptime
-/usr/bin/time -f "ray2 wall %e s" $D bench --data $DATA --limit 16 --quiet --workers 2 --out "$OUT/ray2" > "$OUT/ray2.md"
+/usr/bin/time -f "ray2 wall %e s" $D bench --data $DATA $F --limit 16 --quiet --workers 2 --out "$OUT/ray2" > "$OUT/ray2.md"
 uptime
-/usr/bin/time -f "serial wall %e s" $D bench --data $DATA --limit 16 --quiet --out "$OUT/serial" > "$OUT/serial.md"
+/usr/bin/time -f "serial wall %e s" $D bench --data $DATA $F --limit 16 --quiet --out "$OUT/serial" > "$OUT/serial.md"
 uptime
 .venv/bin/python benchmarks/ray/compare.py "$OUT/serial" "$OUT/ray2"
-/usr/bin/time -f "serial 1-thread wall %e s" env OMP_NUM_THREADS=1 $D bench --data $DATA --limit 16 --quiet \
+/usr/bin/time -f "serial 1-thread wall %e s" env OMP_NUM_THREADS=1 $D bench --data $DATA $F --limit 16 --quiet \
     --out "$OUT/serial_1thread" > "$OUT/serial_1thread.md"
 uptime
 .venv/bin/python benchmarks/ray/compare.py "$OUT/serial" "$OUT/serial_1thread"
 for run in a b; do
-  $D bench --data $DATA --limit 16 --quiet --evaluators cc --peers kiss_matcher --out "$OUT/kiss_$run" > /dev/null
+  $D bench --data $DATA $F --limit 16 --quiet --evaluators cc --peers kiss_matcher --out "$OUT/kiss_$run" > /dev/null
 done
 .venv/bin/python benchmarks/ray/compare.py "$OUT/kiss_a" "$OUT/kiss_b"
 if [ -n "${COPY_TO:-}" ]; then

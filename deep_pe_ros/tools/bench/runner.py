@@ -65,11 +65,16 @@ class BenchOptions:
         """Digest of the shipped weights and trust heads and of every file an extra row names: records
         made with other models (retrained weights, a refitted head) are not resumed as if they were these.
         """
+        from ...config import PRESETS, preset
         from ...descriptor import DEFAULT_WEIGHTS as DESCRIPTOR
         from ...model.weights import WEIGHTS_DIR
 
-        # the learned descriptor only counts for a run that matches with it (no preset does by default)
-        uses_descriptor = bool(self.features) and self.features != "fpfh"
+        # the learned descriptor counts for a run that matches with it: a forced non-FPFH descriptor, or
+        # the presets' own choice when one of them matches with it (outdoor)
+        if self.features is None:
+            uses_descriptor = any(preset(name).features != "fpfh" for name in PRESETS)
+        else:
+            uses_descriptor = self.features != "fpfh"
         files = [f for f in sorted(WEIGHTS_DIR.glob("*.pt")) if uses_descriptor or f.name != DESCRIPTOR.name]
         files += sorted(WEIGHTS_DIR.glob("*.trust.json"))
         for spec in self.extra_weights.values():

@@ -630,6 +630,11 @@ def verifier_identity(cfg, kfs: Sequence[Keyframe] = ()) -> str:
         h.update(w.read_bytes() if w.exists() else str(w).encode())
         head = resolve_head(cfg.calibration, w, cfg.preset)
         h.update(json.dumps(head.to_dict() if head is not None else None, sort_keys=True).encode())
+    if cfg.features != "fpfh":          # matching with the learned descriptor: its weights decide the candidates
+        from ...descriptor import DEFAULT_WEIGHTS
+
+        d = Path(cfg.descriptor_weights) if cfg.descriptor_weights else DEFAULT_WEIGHTS
+        h.update(d.read_bytes() if d.exists() else str(d).encode())
     return h.hexdigest()
 
 
