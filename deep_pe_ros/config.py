@@ -328,7 +328,7 @@ def preset(name: str = "indoor", **overrides: Any) -> Config:
         # candidate_sources stays sc2pcr: with the learned descriptor sc2pcr_r3 gained 1 of 110 generated
         # pairs and no real one for +40 % time (benchmarks/sources, docs/design.md); kiss_matcher and
         # ransac gained nothing there.
-        # features learned: on generated revisits (5-30 m) a correct candidate in 70 vs 60 % of the pairs,
+        # features learned: on generated revisits (5-30 m) a correct candidate in 70 vs 62 % of the pairs,
         # the dev LiDAR inlier ratio 4.4 vs 1.9 %, for ~1.3x the time (benchmarks/features).
         cfg = Config(preset="outdoor", voxel_size=0.30, refine_factor=4.0, nms_radius_factor=2.0,
                      k1=40, k2=30, n_pow=20, max_keypoints=8000, d_thr_factor=2.0, max_violation=0.10,
