@@ -114,13 +114,18 @@ def build_network(dim: int = 32, width: int = 64):
     return PatchNet()
 
 
+def weights_path(path: Optional[str] = None) -> Path:
+    """The weights file a ``descriptor_weights`` value names (empty: the shipped ``descriptor.pt``)."""
+    return Path(path) if path else DEFAULT_WEIGHTS
+
+
 class LearnedDescriptor:
     """A trained patch network and the patch geometry it was trained with, ready to describe keypoints."""
 
     def __init__(self, path: Optional[str] = None, device: str = "cpu"):
         torch = _torch()
 
-        path = Path(path) if path else DEFAULT_WEIGHTS
+        path = weights_path(path)
         if not path.is_file():
             raise CloudError(f"descriptor weights not found: {path}")
         blob = torch.load(path, map_location="cpu", weights_only=True)
@@ -178,7 +183,7 @@ _CACHE: dict = {}
 
 def get(path: str = "", device: str = "cpu") -> LearnedDescriptor:
     """One loaded descriptor per (weights, device) per process: the node and the bench reuse it."""
-    key = (str(path or DEFAULT_WEIGHTS), str(device))
+    key = (str(weights_path(path)), str(device))
     if key not in _CACHE:
         _CACHE[key] = LearnedDescriptor(path or None, device)
     return _CACHE[key]

@@ -19,7 +19,7 @@ from typing import Dict, List, Optional
 import numpy as np
 
 from ... import icp
-from ...config import EVALUATORS, FEATURES, preset
+from ...config import EVALUATORS, FEATURES, PRESETS, preset
 from ...evaluators import EvaluatorUnavailable, get_evaluator
 from ...metrics import inlier_ratio, is_success, pose_errors
 from ...pipeline import prepare, select, shortlist_of
@@ -65,7 +65,6 @@ class BenchOptions:
         """Digest of the shipped weights and trust heads and of every file an extra row names: records
         made with other models (retrained weights, a refitted head) are not resumed as if they were these.
         """
-        from ...config import PRESETS, preset
         from ...descriptor import DEFAULT_WEIGHTS as DESCRIPTOR
         from ...model.weights import WEIGHTS_DIR
 

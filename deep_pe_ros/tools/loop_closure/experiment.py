@@ -631,9 +631,9 @@ def verifier_identity(cfg, kfs: Sequence[Keyframe] = ()) -> str:
         head = resolve_head(cfg.calibration, w, cfg.preset)
         h.update(json.dumps(head.to_dict() if head is not None else None, sort_keys=True).encode())
     if cfg.features != "fpfh":          # matching with the learned descriptor: its weights decide the candidates
-        from ...descriptor import DEFAULT_WEIGHTS
+        from ...descriptor import weights_path as descriptor_path
 
-        d = Path(cfg.descriptor_weights) if cfg.descriptor_weights else DEFAULT_WEIGHTS
+        d = descriptor_path(cfg.descriptor_weights)
         h.update(d.read_bytes() if d.exists() else str(d).encode())
     return h.hexdigest()
 
