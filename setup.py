@@ -23,6 +23,7 @@ install_requires = [
     "torch>=2.2",
     "open3d-cpu>=0.18",
     "rosbags>=0.10",       # replay, make-bag (reads and writes rosbag2 without a ROS runtime)
+    "threadpoolctl>=3.1",  # numpy's BLAS on one thread while a pair registers (kernels.blas_threads)
     # requirements/runtime-rosdep.txt: from apt on a ROS machine (package.xml), from pip elsewhere.
     # Lower bounds: Ubuntu 24.04's apt versions (the core tests pass with numpy 1.26.4, scipy 1.11.4).
     "numpy>=1.26",

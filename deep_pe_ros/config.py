@@ -88,6 +88,9 @@ class Config:
     # Deep-PE on the CPU: threads that score disjoint slices of the candidates at once, each on one torch
     # thread; 0 = auto (min(2, torch's CPU threads)), 1 = serial
     deep_pe_workers: int = 0
+    # numpy's BLAS threads while a pair registers: 0 = auto (one: its idle threads spin and slow the Open3D
+    # and torch work that follows; deep_pe_ros/kernels.py), n = n threads, -1 = left as it is
+    blas_threads: int = 0
     seed: int = 0
     # --- sensor model (free-space / visibility reasoning; the sensor sits at the cloud frame origin
     # unless sensor_pose says otherwise) -----------------------------------------------------------
@@ -266,6 +269,7 @@ class Config:
         need(0.0 <= self.max_violation <= 1.0, "max_violation", "must be in [0, 1] (0 = off)")
         need(1 <= self.free_space_rerank <= 64, "free_space_rerank", "must be in [1, 64] (1 = off)")
         need(0 <= self.deep_pe_workers <= 64, "deep_pe_workers", "must be in [0, 64] (0 = auto, 1 = serial)")
+        need(-1 <= self.blas_threads <= 256, "blas_threads", "must be in [-1, 256] (0 = auto, -1 = as it is)")
         self._validate_sources()
         if self.sensor_model in ("pinhole", "spherical"):
             from .visibility import SensorError, sensor_from_dict

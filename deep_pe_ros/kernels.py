@@ -14,15 +14,24 @@ So the path is chosen per machine and device, once per process:
   measures the density below which the sparse product beats it; each call then takes the sparse path
   when its rows are sparser than that.
 Every path gives identical counts, so the choice changes speed only.
+
+numpy's BLAS (the OpenBLAS that numpy and scipy wheels bundle) keeps its own thread pool, whose idle
+threads spin for a while after every call. Our numpy GEMMs are small (S×9 by 9×N residuals, Kabsch sums),
+but the spinning threads take the cores from the Open3D and torch work that follows: on a 2-core VM the
+FPFH after a residual pass took 55-65 ms instead of 32, and the real 3DMatch pair 390 → 342 ms overall.
+So while a pair registers numpy's BLAS runs on one thread (``blas_threads``, ``DEEP_PE_BLAS_THREADS``;
+−1 leaves it as it is) and is restored afterwards; OpenBLAS splits a GEMM over its output, never over the
+sum, so the floats are the same on any number of threads (``test_kernels.py`` checks a pair bit for bit).
 """
 
 from __future__ import annotations
 
+import contextlib
 import os
 import threading
 import time
 from dataclasses import dataclass, field
-from typing import Callable, Dict, Optional
+from typing import Callable, Dict, Iterator, Optional
 
 COUNT_GEMM_PATHS = ("auto", "int8", "float32", "sparse")   # the count_gemm parameter's choices (Config)
 
@@ -222,6 +231,96 @@ def count_product(A, B, forced: Optional[str] = None):
     return CountProduct(B, forced)(A)
 
 
-def describe(device=None, forced: Optional[str] = None) -> str:
-    """One line for logs: the paths chosen on this machine."""
-    return choice(device, forced).describe()
+def describe(device=None, forced: Optional[str] = None, blas: int = 0) -> str:
+    """One line for logs: the paths chosen on this machine (the count GEMM, numpy's BLAS threads)."""
+    try:
+        b = blas_choice(blas).describe()
+    except ValueError as err:
+        b = f"blas_threads=? ({err})"
+    return f"{choice(device, forced).describe()}; {b}"
+
+
+# --- numpy's BLAS threads (see the module docstring) -----------------------------------------------
+BLAS_ENV = "DEEP_PE_BLAS_THREADS"
+_blas_lock = threading.Lock()
+_blas_ctl = None            # threadpoolctl controller of the loaded BLAS libraries; False: none to control
+_blas_active = 0            # registrations inside blas_threads() right now (the limit is one per process)
+_blas_limiter = None
+
+
+@dataclass
+class BlasChoice:
+    """numpy's BLAS thread count while a pair registers (None: left as it is), and why."""
+
+    threads: Optional[int]
+    reason: str
+
+    def describe(self) -> str:
+        return f"blas_threads={'as is' if self.threads is None else self.threads} ({self.reason})"
+
+
+def _blas_controller():
+    """The BLAS libraries loaded so far (numpy's and scipy's OpenBLAS) as threadpoolctl sees them, or None."""
+    global _blas_ctl
+    with _blas_lock:
+        if _blas_ctl is None:
+            try:
+                import scipy.spatial  # noqa: F401  (loads scipy's BLAS, so the controller sees it too)
+                from threadpoolctl import ThreadpoolController
+
+                _blas_ctl = ThreadpoolController().select(user_api="blas") or False
+            except Exception:       # threadpoolctl missing or failing: speed only, never an error
+                _blas_ctl = False
+        return _blas_ctl or None
+
+
+def blas_choice(requested: int = 0, env: Optional[str] = None) -> BlasChoice:
+    """The rule: ``requested`` > 0 is taken as it is, −1 leaves the pools alone, 0 (auto) means
+    ``DEEP_PE_BLAS_THREADS`` when set, else one thread where there is a threaded BLAS to limit.
+    """
+    env = os.environ.get(BLAS_ENV, "") if env is None else env
+    forced = "forced"
+    if requested == 0 and env.strip():
+        try:
+            requested = int(env)
+        except ValueError:
+            raise ValueError(f"{BLAS_ENV}: not an integer: {env!r}") from None
+        forced = BLAS_ENV
+    if requested < -1:
+        raise ValueError(f"blas_threads must be -1, 0 or a thread count, not {requested}")
+    if requested == -1:
+        return BlasChoice(None, "left as it is")
+    ctl = _blas_controller()
+    if ctl is None:
+        return BlasChoice(None, "no BLAS pool found (threadpoolctl not installed or nothing loaded)")
+    if requested > 0:
+        return BlasChoice(requested, forced)
+    found = sorted({f"{c.internal_api} {c.num_threads}" for c in ctl.lib_controllers})
+    return BlasChoice(1, f"auto: numpy's {', '.join(found)} threads spin between calls and take the cores "
+                         "from Open3D and torch")
+
+
+@contextlib.contextmanager
+def blas_threads(requested: int = 0) -> Iterator[BlasChoice]:
+    """Run numpy's BLAS on ``blas_choice(requested).threads`` threads for the ``with`` body, then restored.
+
+    Nested and concurrent bodies share one limit: the first sets it, the last out restores the pools.
+    """
+    global _blas_active, _blas_limiter
+    choice_ = blas_choice(requested)
+    if choice_.threads is None:
+        yield choice_
+        return
+    ctl = _blas_controller()
+    with _blas_lock:
+        if _blas_active == 0:
+            _blas_limiter = ctl.limit(limits=choice_.threads)
+        _blas_active += 1
+    try:
+        yield choice_
+    finally:
+        with _blas_lock:
+            _blas_active -= 1
+            if _blas_active == 0 and _blas_limiter is not None:
+                _blas_limiter.restore_original_limits()
+                _blas_limiter = None

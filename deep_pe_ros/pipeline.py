@@ -16,7 +16,7 @@ from typing import Dict, Optional, Union
 
 import numpy as np
 
-from . import covariance, icp, matching, sc2pcr, sources
+from . import covariance, icp, kernels, matching, sc2pcr, sources
 from . import features as feat
 from .clouds import clean
 from .config import Config, evaluator_identity, preset
@@ -65,6 +65,12 @@ def prepare(source: CloudLike, target: CloudLike, config: Config, hypotheses: Op
     ``target_features``: the target's keypoints from an earlier pair with the same target (see
     :class:`Pipeline`), which skips its FPFH and keeps its Deep-PE features and range image.
     """
+    with kernels.blas_threads(config.blas_threads):
+        return _prepare(source, target, config, hypotheses, need_knn, target_features)
+
+
+def _prepare(source: CloudLike, target: CloudLike, config: Config, hypotheses: Optional[np.ndarray],
+             need_knn: bool, target_features: Optional[Features]) -> Prepared:
     src = _as_cloud(source, "source")
     tgt = _as_cloud(target, "target")
     timings = {}
@@ -172,6 +178,11 @@ def shortlist_of(prep: Prepared, config: Optional[Config] = None, num_hypotheses
 def select(prep: Prepared, evaluator: Evaluator, config: Optional[Config] = None) -> Result:
     """Let ``evaluator`` choose among the shortlisted candidates, refine the winner, judge failure."""
     cfg = config or prep.ctx.config
+    with kernels.blas_threads(cfg.blas_threads):
+        return _select(prep, evaluator, cfg)
+
+
+def _select(prep: Prepared, evaluator: Evaluator, cfg: Config) -> Result:
     ctx = prep.ctx
     timings = dict(prep.timings_ms)
     N = len(ctx.corr)
@@ -369,12 +380,13 @@ class Pipeline:
         t0 = time.perf_counter()
         key = self._target_key(target)
         cached = self._target[1] if self._target is not None and self._target[0] == key else None
-        prep = prepare(source, target, self._config, hypotheses, target_features=cached)
-        if cached is not None:
-            self.target_reuses += 1
-        else:
-            self._target = (key, prep.ctx.target)
-        res = select(prep, self._evaluator, self._config)
+        with kernels.blas_threads(self._config.blas_threads):     # one limit for both stages
+            prep = prepare(source, target, self._config, hypotheses, target_features=cached)
+            if cached is not None:
+                self.target_reuses += 1
+            else:
+                self._target = (key, prep.ctx.target)
+            res = select(prep, self._evaluator, self._config)
         res.timings_ms["total"] = _ms(t0)
         res.target_reused = cached is not None
         return res

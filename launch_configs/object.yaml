@@ -24,6 +24,7 @@ register_node:
     device: auto              # auto | cpu | cuda
     count_gemm: auto          # auto (fastest on this machine) | int8 | float32 | sparse: identical counts
     deep_pe_workers: 0        # CPU threads sharing Deep-PE scoring (0 = auto, 1 = serial)
+    blas_threads: 0           # numpy's BLAS threads during a pair (0 = auto: one; -1 = as it is): same results
     # free-space test (fsv evaluator, visibility models, max_violation); the camera is at the cloud
     # frame origin unless sensor_pose [x, y, z, roll, pitch, yaw] says otherwise. E.g. a 640x480 depth
     # camera: sensor_model: pinhole, sensor_width: 640, sensor_height: 480, sensor_fx: 615.0, sensor_fy: 615.0

@@ -23,6 +23,7 @@ register_node:
     device: auto              # auto | cpu | cuda
     count_gemm: auto          # auto (fastest on this machine) | int8 | float32 | sparse: identical counts
     deep_pe_workers: 0        # CPU threads sharing Deep-PE scoring (0 = auto, 1 = serial)
+    blas_threads: 0           # numpy's BLAS threads during a pair (0 = auto: one; -1 = as it is): same results
     # free-space test: a 64-beam spinning LiDAR (HDL-64E-like), sensor at the cloud frame origin
     sensor_model: spherical   # none | pinhole | spherical | auto
     sensor_width: 0           # px (pinhole) / azimuth bins (spherical; 0 = 360/h_res)

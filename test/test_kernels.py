@@ -133,8 +133,68 @@ def test_choice_is_made_once_per_process_and_logged(monkeypatch):
     seen = []
     monkeypatch.setattr(kernels, "decide", lambda d, f: seen.append(f) or kernels.Choice("float32", "test"))
     monkeypatch.delenv(kernels.ENV, raising=False)
-    assert kernels.describe("cpu") == "count_gemm=float32 (test)"
+    assert kernels.describe("cpu").startswith("count_gemm=float32 (test); blas_threads=")
     kernels.describe("cpu")
     monkeypatch.setenv(kernels.ENV, "int8")
     kernels.choice("cpu")
     assert seen == ["auto", "int8"]
+
+
+# --- numpy's BLAS threads while a pair registers -------------------------------------------------------
+def _blas_counts():
+    from threadpoolctl import threadpool_info
+
+    return {i["num_threads"] for i in threadpool_info() if i["user_api"] == "blas"}
+
+
+def test_blas_choice_rule():
+    assert kernels.blas_choice(-1, env="").threads is None                 # left as it is
+    assert kernels.blas_choice(-1, env="4").threads is None                # a forced value beats the env
+    auto = kernels.blas_choice(0, env="")
+    assert auto.threads == 1 and auto.reason.startswith("auto: numpy's openblas")
+    assert kernels.blas_choice(3, env="").describe() == "blas_threads=3 (forced)"
+    assert kernels.blas_choice(0, env="2").describe() == f"blas_threads=2 ({kernels.BLAS_ENV})"
+    with pytest.raises(ValueError, match=kernels.BLAS_ENV):
+        kernels.blas_choice(0, env="two")
+    with pytest.raises(ValueError, match="blas_threads"):
+        kernels.blas_choice(-2, env="")
+    with pytest.raises(ConfigError, match="blas_threads"):
+        Config(blas_threads=-5).validate()
+
+
+def test_blas_threads_limit_the_pools_inside_and_restore_them(monkeypatch):
+    from threadpoolctl import threadpool_limits
+
+    monkeypatch.delenv(kernels.BLAS_ENV, raising=False)
+    with threadpool_limits(limits=2, user_api="blas"):      # a two-thread pool, as on any multi-core machine
+        assert _blas_counts() == {2}
+        with kernels.blas_threads(0) as c:
+            assert c.threads == 1 and _blas_counts() == {1}
+            with kernels.blas_threads(0):                    # nested (Pipeline.register around prepare, select)
+                assert _blas_counts() == {1}
+            assert _blas_counts() == {1}                     # the inner exit does not restore
+        assert _blas_counts() == {2}
+        with kernels.blas_threads(-1) as c:
+            assert c.threads is None and _blas_counts() == {2}
+        with kernels.blas_threads(3):
+            assert _blas_counts() == {3}
+        assert _blas_counts() == {2}
+
+
+def test_a_pair_registers_bit_for_bit_on_any_number_of_blas_threads(real_pair, monkeypatch):
+    """The limit changes speed only: OpenBLAS splits a product over its output, never over the sum."""
+    from threadpoolctl import threadpool_limits
+
+    from deep_pe_ros.config import preset
+    from deep_pe_ros.pipeline import Pipeline
+
+    monkeypatch.delenv(kernels.BLAS_ENV, raising=False)
+    cfg = preset("indoor")
+    with threadpool_limits(limits=2, user_api="blas"):
+        runs = [Pipeline(cfg.replace(blas_threads=n), warmup=False).register(real_pair["src"], real_pair["tgt"])
+                for n in (-1, 0)]                            # two threads as they are; auto (one)
+    a, b = runs
+    assert np.array_equal(a.transform, b.transform) and a.confidence == b.confidence
+    for field in ("cc", "scores", "confidences", "shortlist"):
+        assert np.array_equal(getattr(a, field), getattr(b, field)), field
+    assert np.array_equal(a.candidates.R, b.candidates.R) and np.array_equal(a.candidates.t, b.candidates.t)

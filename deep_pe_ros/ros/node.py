@@ -963,8 +963,9 @@ def usage() -> str:
 
 
 def compute_paths(cfg=None) -> str:
-    """The compute paths chosen for this machine (``deep_pe_ros.kernels.describe()``; for ``cfg``'s device
-    and ``count_gemm`` when given), for the ready line; "" where that module or function does not exist.
+    """The compute paths chosen for this machine (``deep_pe_ros.kernels.describe()``; for ``cfg``'s device,
+    ``count_gemm`` and ``blas_threads`` when given), for the ready line; "" where that module or function
+    does not exist.
     """
     try:
         from deep_pe_ros import kernels
@@ -978,7 +979,11 @@ def compute_paths(cfg=None) -> str:
                 raise TypeError
             from deep_pe_ros.devices import resolve_device
 
-            text = describe(resolve_device(cfg.device), getattr(cfg, "count_gemm", None))
+            dev, gemm = resolve_device(cfg.device), getattr(cfg, "count_gemm", None)
+            try:
+                text = describe(dev, gemm, blas=getattr(cfg, "blas_threads", 0))
+            except TypeError:       # a describe() without the BLAS argument
+                text = describe(dev, gemm)
         except TypeError:           # a describe() without those arguments
             text = describe()
         text = str(text).strip()

@@ -95,6 +95,9 @@ PARAMS: Tuple[Param, ...] = (
     Param("deep_pe_workers", int, "Deep-PE on the CPU: threads that score disjoint slices of the candidates "
           "at once, each on one torch thread (the same scores as serial); 0 = auto (min(2, torch's CPU threads)), "
           "1 = serial.", field="deep_pe_workers", range=(0, 64)),
+    Param("blas_threads", int, "numpy's BLAS threads while a pair registers: 0 = auto (one: its idle threads "
+          "spin between calls and take the cores from Open3D and torch; the results are the same), n = n threads, "
+          "-1 = left as it is.", field="blas_threads", range=(-1, 256)),
     # Free-space (visibility) reasoning: the sensor sits at the cloud frame's origin (REP 103/105
     # sensor frames) unless sensor_pose says where it is mounted in that frame.
     Param("sensor_model", str, "Range sensor of the clouds for the free-space test (fsv evaluator, "

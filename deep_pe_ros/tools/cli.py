@@ -420,7 +420,7 @@ def _run_register(args) -> int:
 
         dev = resolve_device(cfg.device)
         print(f"deep-pe: config {cfg.preset}, voxel {cfg.voxel_size:g} m, evaluator {cfg.evaluator}, device {dev}; "
-              f"paths: {kernels.describe(dev, cfg.count_gemm)}", file=sys.stderr)
+              f"paths: {kernels.describe(dev, cfg.count_gemm, cfg.blas_threads)}", file=sys.stderr)
     if args.warmup:
         pipe.warmup()
         prof.mark("warm-up")
