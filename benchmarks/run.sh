@@ -137,7 +137,8 @@ if want features; then
 fi
 
 # --- shortlist: how often a correct candidate survives each pre-score (CC, MSAC, pose NMS, flat-count δ), and its
-#     size, with FPFH and the learned descriptor, on generated val sets and the dev set (cues of training/collect.py)
+#     size, with FPFH and the learned descriptor, on generated val sets and the dev set (cues of training/collect.py);
+#     N = 2500 on every set, as the committed reports were made (the outdoor preset keeps 5000 since 2026-12-24)
 if want shortlist; then
   gen datasets/val/indoor_lo --kind indoor --split val --pairs 40 --seed 0 --bin lo
   gen datasets/val/outdoor --kind outdoor --split val --pairs 20 --seed 0
@@ -145,7 +146,8 @@ if want shortlist; then
   gen datasets/val_revisit/outdoor_revisit --kind outdoor --split val --pairs 60 --seed 50000 --bin revisit
   SETS="datasets/val/indoor_lo datasets/val_desc/object_lo datasets/val/outdoor datasets/val_revisit/outdoor_revisit"
   for f in fpfh learned; do
-    .venv/bin/python training/collect.py --features $f --out runs/cues_$f $SETS ../shared/data/real/dev
+    .venv/bin/python training/collect.py --features $f --max-correspondences 2500 --out runs/cues_$f $SETS \
+        ../shared/data/real/dev
     C=runs/cues_$f
     .venv/bin/python benchmarks/shortlist/analyze.py $C/val_indoor_lo $C/val_desc_object_lo $C/val_outdoor \
         $C/val_revisit_outdoor_revisit $C/real_dev --out benchmarks/shortlist/$f.md

@@ -5,7 +5,8 @@
 
 1. The real 3DMatch pair (``../shared/data/real/3dmatch_demo.npz``): each stage of the default Deep-PE
    pipeline and of CC, in one process after the warm-up (median of ``--repeats``), beside Open3D FPFH +
-   RANSAC (the tutorial's settings, its FPFH timed with it) and KISS-Matcher from the raw clouds.
+   RANSAC (the tutorial's settings, its FPFH timed with it) and KISS-Matcher from the raw clouds; and
+   Deep-PE again with ``blas_threads: -1`` (numpy's BLAS pool left as it is: what ``auto`` saves).
 2. The first ``--pairs`` pairs of the generated ``indoor_lo`` test set: median total per pair of the
    same three, and how many each registers.
 3. SC2-PCR time against the correspondence budget N (2500, 5000, 8000) on the real pair at 2.5 cm, and at
@@ -65,14 +66,15 @@ def real_pair(repeats: int) -> list:
     out = [f"Real 3DMatch pair ({len(src)} / {len(tgt)} points, voxel 5 cm), one process after warm-up, "
            f"median of {repeats}, ms:", "",
            "| run | " + " | ".join(STAGES) + " | correct |", "|---|" + "---|" * (len(STAGES) + 1)]
-    for ev in ("deep_pe", "cc"):
-        pl = Pipeline(preset("indoor", evaluator=ev))
+    for ev, label, over in (("deep_pe", "deep_pe", {}), ("cc", "cc", {}),
+                            ("deep_pe", "deep_pe, numpy's BLAS threads as they are", {"blas_threads": -1})):
+        pl = Pipeline(preset("indoor", evaluator=ev, **over))
         runs = []
         for _ in range(repeats):
             pl.forget_target()                     # one-shot pairs: nothing reused
             runs.append(pl.register(src, tgt))
         med = {k: float(np.median([r.timings_ms.get(k, 0.0) for r in runs])) for k in STAGES}
-        out.append(f"| pipeline, {ev} | " + " | ".join(f"{med[k]:.0f}" for k in STAGES)
+        out.append(f"| pipeline, {label} | " + " | ".join(f"{med[k]:.0f}" for k in STAGES)
                    + f" | {bool(is_success(runs[0].transform, T_gt))} |")
     rs = [_open3d_ransac(src, tgt, 0.05) for _ in range(repeats)]
     f, r = float(np.median([x[1] for x in rs])), float(np.median([x[2] for x in rs]))

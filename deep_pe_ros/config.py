@@ -334,9 +334,12 @@ def preset(name: str = "indoor", **overrides: Any) -> Config:
         # ransac gained nothing there.
         # features learned: on generated revisits (5-30 m) a correct candidate in 70 vs 62 % of the pairs,
         # the dev LiDAR inlier ratio 4.4 vs 1.9 %, for ~1.3x the time (benchmarks/features).
+        # max_correspondences 5000: on the held-out generated revisit val set a correct candidate in 85 vs
+        # 70 % of the pairs and RR 85 vs 72 % (with the head fitted at 5000, revisits included), every
+        # wrong answer flagged, for ~1.6x the time (SC2-PCR's N x N stages; docs/findings.md).
         cfg = Config(preset="outdoor", voxel_size=0.30, refine_factor=4.0, nms_radius_factor=2.0,
                      k1=40, k2=30, n_pow=20, max_keypoints=8000, d_thr_factor=2.0, max_violation=0.10,
-                     features="learned")
+                     features="learned", max_correspondences=5000)
     elif name == "object":
         # Every threshold is a multiple of the voxel, so an object scan is the indoor pipeline at 2 mm.
         # (free_space_screen + parallel_scanner_fallback: measured on the real dev set, not taken; see

@@ -11,7 +11,7 @@ register_node:
     k: 16                     # Deep-PE neighbours per point
     t: 0.0                    # m, Deep-PE neighbour threshold; 0 = 2 x voxel_size
     lambda: 0.5               # confidence below this = failure
-    max_correspondences: 2500
+    max_correspondences: 5000  # correspondences SC2-PCR gets (the far revisits need 5000; docs/design.md)
     features: learned         # matching descriptor: fpfh | learned | fpfh+learned (docs/design.md)
     descriptor_weights: ""    # "" = the shipped learned descriptor
     candidate_sources: sc2pcr  # sc2pcr first, then any of sc2pcr_r3, ransac, kiss_matcher (docs/design.md)

@@ -119,7 +119,7 @@ def _generate_commands():
 def test_revisit_sets_use_seeds_disjoint_from_training_and_each_other():
     cmds = _generate_commands()
     rv = {c[5]: c for c in cmds if c[4] == "revisit"}
-    assert {c[1] for c in rv.values()} == {"test", "val"}, rv
+    assert {c[1] for c in rv.values()} == {"train", "val", "test"}, rv      # train: the outdoor head's ranking
     test_set = next(c for c in rv.values() if c[1] == "test")
     assert test_set[0] == "benchmarks/run.sh" and test_set[5] == "datasets/test/outdoor_revisit"
     assert test_set[3] == 60 and any(c[1] == "val" and c[0] == "training/run.sh" for c in rv.values())
@@ -131,7 +131,8 @@ def test_revisit_sets_use_seeds_disjoint_from_training_and_each_other():
     for c in rv.values():
         r = scenes(c)
         assert r.start >= SPLITS[c[1]] and r.stop <= split_range(c[1]).stop
-        assert r.start >= train.stop                      # never a training street
+        if c[1] != "train":
+            assert r.start >= train.stop                  # a val or test revisit is never on a training street
         for other in cmds:
             if other[5] != c[5] and other[1] == c[1]:     # another outdoor set of the same split
                 o = scenes(other)

@@ -3,7 +3,6 @@
 # and the comparison models that benchmarks/ablation and benchmarks/visibility benchmark beside them (runs/,
 # not shipped). Which command makes which file: training/README.md. Run from the repo root after `make setup`:
 #   bash training/run.sh [indoor] [comparisons] [outdoor] [heads]      (no argument: all four, in this order)
-#   bash training/run.sh revisit      the LiDAR revisit val set alone (not in the default: no shipped file uses it yet)
 # Everything is fitted on generated data; ../shared/data/real/dev is only benchmarked (benchmarks/real_dev).
 # The sections run in this order because the heads reuse folder names of the network sets (see `heads`).
 set -euo pipefail
@@ -81,6 +80,11 @@ if want heads; then
   $G --kind outdoor --split val --pairs 30 --seed 0 --out datasets/val_outdoor/outdoor
   $G --kind outdoor --split val --pairs 10 --seed 20000 --bin none --out datasets/val_outdoor/outdoor_none
   $G --kind outdoor --split val --pairs 30 --seed 30000 --bin lo --out datasets/val_outdoor/outdoor_lo
+  # LiDAR revisits (5-30 m apart, any heading) for the outdoor head: train for its ranking, val2 for its
+  # calibration and free-space stage; val (the `revisit` set) stays out of every fit, for check.py
+  $G --kind outdoor --split train --pairs 120 --seed 50000 --bin revisit --out datasets/train_revisit/outdoor_revisit
+  $G --kind outdoor --split val --pairs 60 --seed 60000 --bin revisit --out datasets/val_revisit2/outdoor_revisit
+  $G --kind outdoor --split val --pairs 60 --seed 50000 --bin revisit --out datasets/val_revisit/outdoor_revisit
   # object scans with the wave relief (the generator before 2026-12-16, byte-identical with --relief waves),
   # which the shipped object head is calibrated on
   W="--relief waves"
@@ -93,8 +97,10 @@ if want heads; then
   P=".venv/bin/python training/collect.py"
   $P --out runs/cues datasets/val/indoor_lo datasets/val/indoor_hi datasets/val/indoor_none datasets/train/indoor_lo \
      datasets/train/indoor_hi
-  $P --out runs/cues datasets/val_outdoor/outdoor datasets/val_outdoor/outdoor_lo datasets/val_outdoor/outdoor_none \
-     datasets/train_outdoor/outdoor datasets/train_outdoor/outdoor_none
+  # (outdoor: the preset's learned descriptor and N = 5000 correspondences, hence runs/cues5k)
+  $P --out runs/cues5k datasets/val_revisit/outdoor_revisit datasets/val_revisit2/outdoor_revisit \
+     datasets/train_revisit/outdoor_revisit datasets/val_outdoor/outdoor datasets/val_outdoor/outdoor_lo \
+     datasets/val_outdoor/outdoor_none datasets/train_outdoor/outdoor datasets/train_outdoor/outdoor_none
   $P --out runs/cues datasets/val_object/object_lo datasets/val_object/object_hi datasets/val_object/object_none \
      datasets/val_object/object_hi2 datasets/val_object/object_lo2
   # first stage (ranking and calibration); each writes WEIGHTS_STEM[.PRESET].trust.json beside the weights
@@ -102,8 +108,10 @@ if want heads; then
   R=runs/cues
   $F --weights deep_pe_ros/weights/deep_pe_indoor.pt --select $R/train_indoor_lo $R/train_indoor_hi \
      --calibrate $R/val_indoor_lo $R/val_indoor_hi $R/val_indoor_none                 # deep_pe_indoor.trust.json
-  $F --weights deep_pe_ros/weights/deep_pe_outdoor.pt --select $R/train_outdoor_outdoor $R/train_outdoor_outdoor_none \
-     --calibrate $R/val_outdoor_outdoor $R/val_outdoor_outdoor_lo $R/val_outdoor_outdoor_none  # deep_pe_outdoor.trust.json
+  R5=runs/cues5k
+  $F --weights deep_pe_ros/weights/deep_pe_outdoor.pt --select $R5/train_outdoor_outdoor $R5/train_outdoor_outdoor_none \
+     $R5/train_revisit_outdoor_revisit --calibrate $R5/val_outdoor_outdoor $R5/val_outdoor_outdoor_lo \
+     $R5/val_outdoor_outdoor_none $R5/val_revisit2_outdoor_revisit                      # deep_pe_outdoor.trust.json
   $F --weights deep_pe_ros/weights/deep_pe_indoor.pt --preset object --select $R/train_indoor_lo $R/train_indoor_hi \
      --calibrate $R/val_object_object_lo $R/val_object_object_hi $R/val_object_object_none \
      $R/val_object_object_lo2 $R/val_object_object_hi2                               # deep_pe_indoor.object.trust.json
@@ -113,14 +121,15 @@ if want heads; then
   $V --weights deep_pe_ros/weights/deep_pe_indoor.pt --head deep_pe_ros/weights/deep_pe_indoor.trust.json \
      --cache runs/vis_rows/indoor.jsonl datasets/val/indoor_lo datasets/val/indoor_hi datasets/val/indoor_none
   $V --weights deep_pe_ros/weights/deep_pe_outdoor.pt --head deep_pe_ros/weights/deep_pe_outdoor.trust.json \
-     --cache runs/vis_rows/outdoor.jsonl datasets/val_outdoor/outdoor datasets/val_outdoor/outdoor_lo \
-     datasets/val_outdoor/outdoor_none
+     --cache runs/vis_rows/outdoor5k.jsonl datasets/val_outdoor/outdoor datasets/val_outdoor/outdoor_lo \
+     datasets/val_outdoor/outdoor_none datasets/val_revisit2/outdoor_revisit
   # the fitted heads on their calibration cues (chosen candidate before refinement, λ = 0.5): a quick check
   # before the full reports (bash benchmarks/run.sh real_dev trust_generated)
   K=".venv/bin/python training/check.py"
   $K --head deep_pe_ros/weights/deep_pe_indoor.trust.json $R/val_indoor_lo $R/val_indoor_hi $R/val_indoor_none
   $K --head deep_pe_ros/weights/deep_pe_indoor.object.trust.json $R/val_object_object_lo $R/val_object_object_hi
-  $K --head deep_pe_ros/weights/deep_pe_outdoor.trust.json $R/val_outdoor_outdoor $R/val_outdoor_outdoor_lo
+  $K --head deep_pe_ros/weights/deep_pe_outdoor.trust.json $R5/val_outdoor_outdoor $R5/val_outdoor_outdoor_lo \
+     $R5/val_revisit_outdoor_revisit                       # the held-out revisits: in no fit of this head
 fi
 
 # --- descriptor: deep_pe_ros/weights/descriptor.pt, the learned matching descriptor (features: learned; the
@@ -137,9 +146,3 @@ if want descriptor; then
       --epochs 12 --out deep_pe_ros/weights/descriptor.pt
 fi
 
-# --- revisit: the LiDAR revisit val set (5-30 m apart, any relative heading; docs/data.md), scenes 1 050 000 +,
-#     disjoint from training (split) and from every other outdoor val set (seed offset). In its own folder, so that
-#     `--val datasets/val_outdoor` of the outdoor network does not pick it up. The test set is benchmarks/run.sh's.
-if want revisit; then
-  $G --kind outdoor --split val --pairs 60 --seed 50000 --bin revisit --out datasets/val_revisit/outdoor_revisit
-fi
