@@ -330,8 +330,8 @@ def preset(name: str = "indoor", **overrides: Any) -> Config:
         # KITTI-style: 1.2 m IRLS threshold (= 4 voxels), wider NMS, bigger consensus sets, 20 power
         # iterations (SC2-PCR's final KITTI configuration); keypoints are capped before matching.
         # candidate_sources stays sc2pcr: kiss_matcher and ransac add no correct candidate; sc2pcr_r3 adds
-        # none either, but its shortlisted poses lifted Deep-PE on the revisit *test* set 77 -> 82 % for
-        # +0.66 s a pair (benchmarks/sources, docs/design.md): to be confirmed on a val set first.
+        # none either, and its shortlisted poses (revisit val RR 85 -> 88 %) left a wrong answer unflagged
+        # there, for +0.6 s a pair (benchmarks/sources, docs/findings.md).
         # features learned: on generated revisits (5-30 m) a correct candidate in 70 vs 62 % of the pairs,
         # the dev LiDAR inlier ratio 4.4 vs 1.9 %, for ~1.3x the time (benchmarks/features).
         # max_correspondences 5000: on the held-out generated revisit val set a correct candidate in 85 vs
