@@ -84,14 +84,16 @@ fi
 vis_bench() {  # OUT ARGS...
   local out=$1; shift
   fresh "$out"
-  $D bench --data $TEST --evaluators cc --peers "" --deltas 0.4 --lambdas 0.3,0.5,0.7 --features fpfh "$@" --out "$out"
+  $D bench --data $TEST --evaluators cc --peers "" --deltas 0.4 --lambdas 0.3,0.5,0.7 --features fpfh \
+      --max-correspondences 2500 "$@" --out "$out"
 }
-# --features fpfh: the visibility models were compared on FPFH candidates on every set (before the outdoor
-# preset's learned descriptor, 2026-12-22)
+# --features fpfh --max-correspondences 2500: the visibility models were compared on FPFH candidates at
+# N = 2500 on every set (before the outdoor preset's learned descriptor, 2026-12-22, and its N = 5000,
+# 2026-12-24). The committed report's outdoor deep_pe row used the outdoor trust head of its day (git).
 if want visibility; then
   fresh benchmarks/visibility
   $D bench --data $TEST --evaluators cc,fsv,deep_pe --peers "" --deltas 0.4 --lambdas 0.3,0.5,0.7 --features fpfh \
-      --extra-weights deep_pe_plain_ft4=runs/ft_plain_4ep.pt --extra-weights deep_pe_visibility_ft4=runs/ft_vis_4ep.pt \
+      --max-correspondences 2500 --extra-weights deep_pe_plain_ft4=runs/ft_plain_4ep.pt --extra-weights deep_pe_visibility_ft4=runs/ft_vis_4ep.pt \
       --out benchmarks/visibility
   R=benchmarks/visibility/replication
   vis_bench runs/bench_vis_s1 --extra-weights deep_pe_visibility_ft4_s1=runs/ft_vis_4ep_s1.pt

@@ -78,6 +78,23 @@ def test_config_validation_and_scaling():
     assert preset("indoor", inlier_threshold_m=0.07).inlier_threshold == pytest.approx(0.07)
 
 
+def test_preset_files_match_their_presets_where_both_set_a_value():
+    """A launch file and the library preset it names agree on the matching and candidate settings (the
+    outdoor preset's 5000 correspondences and learned descriptor, the others' 2500 and FPFH).
+    """
+    from pathlib import Path
+
+    import yaml
+
+    for name in ("indoor", "outdoor", "object"):
+        path = Path(__file__).resolve().parents[1] / "launch_configs" / f"{name}.yaml"
+        values = yaml.safe_load(path.read_text())["register_node"]["ros__parameters"]
+        cfg = preset(values["config"])
+        for key in ("max_correspondences", "features", "candidate_sources", "delta", "k", "blas_threads"):
+            assert values[key] == getattr(cfg, key), (name, key)
+    assert preset("outdoor").max_correspondences == 5000 and preset("indoor").max_correspondences == 2500
+
+
 def test_unchanged_target_is_described_once(real_pair, one_torch_thread):
     """Keyframe / latched-map use: the second pair against the same target reuses its keypoints, FPFH,
     Deep-PE features and range image, and registers exactly as a fresh pipeline would.
