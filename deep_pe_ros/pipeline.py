@@ -380,13 +380,12 @@ class Pipeline:
         t0 = time.perf_counter()
         key = self._target_key(target)
         cached = self._target[1] if self._target is not None and self._target[0] == key else None
-        with kernels.blas_threads(self._config.blas_threads):     # one limit for both stages
-            prep = prepare(source, target, self._config, hypotheses, target_features=cached)
-            if cached is not None:
-                self.target_reuses += 1
-            else:
-                self._target = (key, prep.ctx.target)
-            res = select(prep, self._evaluator, self._config)
+        prep = prepare(source, target, self._config, hypotheses, target_features=cached)
+        if cached is not None:
+            self.target_reuses += 1
+        else:
+            self._target = (key, prep.ctx.target)
+        res = select(prep, self._evaluator, self._config)
         res.timings_ms["total"] = _ms(t0)
         res.target_reused = cached is not None
         return res

@@ -170,7 +170,7 @@ def test_blas_threads_limit_the_pools_inside_and_restore_them(monkeypatch):
         assert _blas_counts() == {2}
         with kernels.blas_threads(0) as c:
             assert c.threads == 1 and _blas_counts() == {1}
-            with kernels.blas_threads(0):                    # nested (Pipeline.register around prepare, select)
+            with kernels.blas_threads(0):                    # nested: one limit, counted
                 assert _blas_counts() == {1}
             assert _blas_counts() == {1}                     # the inner exit does not restore
         assert _blas_counts() == {2}
