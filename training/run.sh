@@ -60,7 +60,16 @@ if want outdoor; then
   $G --kind outdoor --split val --pairs 10 --seed 20000 --bin none --out datasets/val_outdoor/outdoor_none
   $D train --data datasets/train_outdoor --val datasets/val_outdoor --out runs/outdoor_ft12.pt --epochs 12 \
       --workers 1 --threads 1 --cache runs/cache_outdoor --seed 0 --init deep_pe_ros/weights/deep_pe_indoor.pt --lr 3e-4
-  cp runs/outdoor_ft12.pt deep_pe_ros/weights/deep_pe_outdoor.pt
+  # then 8 epochs more on streets and LiDAR revisits (5-30 m apart, any heading), with the preset's candidates
+  # (learned descriptor, N = 5000); val_revisit2 joins the street val set, val_revisit stays out (the `heads` check)
+  $G --kind outdoor --split train --pairs 120 --seed 50000 --bin revisit --out datasets/train_revisit/outdoor_revisit
+  $G --kind outdoor --split val --pairs 60 --seed 60000 --bin revisit --out datasets/val_revisit2/outdoor_revisit
+  rm -rf runs/ft_rev && mkdir -p runs/ft_rev/train runs/ft_rev/val
+  cp -al datasets/train_outdoor/outdoor datasets/train_outdoor/outdoor_none datasets/train_revisit/outdoor_revisit runs/ft_rev/train/
+  cp -al datasets/val_outdoor/outdoor datasets/val_outdoor/outdoor_none datasets/val_revisit2/outdoor_revisit runs/ft_rev/val/
+  $D train --data runs/ft_rev/train --val runs/ft_rev/val --out runs/outdoor_rev_ft.pt --epochs 8 --workers 2 \
+      --threads 2 --cache runs/cache_outdoor_rev --seed 0 --init runs/outdoor_ft12.pt --lr 3e-4
+  cp runs/outdoor_rev_ft.pt deep_pe_ros/weights/deep_pe_outdoor.pt
 fi
 
 # --- heads: deep_pe_indoor.trust.json, deep_pe_indoor.object.trust.json, deep_pe_outdoor.trust.json ------------
