@@ -53,17 +53,25 @@ if want comparisons; then
 fi
 
 # --- outdoor: deep_pe_outdoor.pt, the indoor network fine-tuned on generated LiDAR pairs (incl. no-overlap) -------
-if want outdoor; then
+# The street sets and the LiDAR revisits (5-30 m apart, any heading) that the outdoor network and its head share:
+# train_revisit for the network's last epochs and the head's ranking, val_revisit2 for the network's epoch choice,
+# the head's calibration and its free-space stage. Made once per run, whichever section asks first.
+outdoor_sets() {
+  [ -n "${OUTDOOR_SETS_MADE:-}" ] && return
   $G --kind outdoor --split train --pairs 100 --seed 0 --out datasets/train_outdoor/outdoor
   $G --kind outdoor --split train --pairs 20 --seed 20000 --bin none --out datasets/train_outdoor/outdoor_none
   $G --kind outdoor --split val --pairs 30 --seed 0 --out datasets/val_outdoor/outdoor
   $G --kind outdoor --split val --pairs 10 --seed 20000 --bin none --out datasets/val_outdoor/outdoor_none
+  $G --kind outdoor --split train --pairs 120 --seed 50000 --bin revisit --out datasets/train_revisit/outdoor_revisit
+  $G --kind outdoor --split val --pairs 60 --seed 60000 --bin revisit --out datasets/val_revisit2/outdoor_revisit
+  OUTDOOR_SETS_MADE=1
+}
+if want outdoor; then
+  outdoor_sets
   $D train --data datasets/train_outdoor --val datasets/val_outdoor --out runs/outdoor_ft12.pt --epochs 12 \
       --workers 1 --threads 1 --cache runs/cache_outdoor --seed 0 --init deep_pe_ros/weights/deep_pe_indoor.pt --lr 3e-4
   # then 8 epochs more on streets and LiDAR revisits (5-30 m apart, any heading), with the preset's candidates
   # (learned descriptor, N = 5000); val_revisit2 joins the street val set, val_revisit stays out (the `heads` check)
-  $G --kind outdoor --split train --pairs 120 --seed 50000 --bin revisit --out datasets/train_revisit/outdoor_revisit
-  $G --kind outdoor --split val --pairs 60 --seed 60000 --bin revisit --out datasets/val_revisit2/outdoor_revisit
   rm -rf runs/ft_rev && mkdir -p runs/ft_rev/train runs/ft_rev/val
   cp -al datasets/train_outdoor/outdoor datasets/train_outdoor/outdoor_none datasets/train_revisit/outdoor_revisit runs/ft_rev/train/
   cp -al datasets/val_outdoor/outdoor datasets/val_outdoor/outdoor_none datasets/val_revisit2/outdoor_revisit runs/ft_rev/val/
@@ -84,15 +92,9 @@ if want heads; then
   $G --kind indoor --split val --pairs 40 --seed 0 --bin lo --out datasets/val/indoor_lo
   $G --kind indoor --split val --pairs 40 --seed 10000 --bin hi --out datasets/val/indoor_hi
   $G --kind indoor --split val --pairs 20 --seed 20000 --bin none --out datasets/val/indoor_none
-  $G --kind outdoor --split train --pairs 100 --seed 0 --out datasets/train_outdoor/outdoor
-  $G --kind outdoor --split train --pairs 20 --seed 20000 --bin none --out datasets/train_outdoor/outdoor_none
-  $G --kind outdoor --split val --pairs 30 --seed 0 --out datasets/val_outdoor/outdoor
-  $G --kind outdoor --split val --pairs 10 --seed 20000 --bin none --out datasets/val_outdoor/outdoor_none
+  outdoor_sets
   $G --kind outdoor --split val --pairs 30 --seed 30000 --bin lo --out datasets/val_outdoor/outdoor_lo
-  # LiDAR revisits (5-30 m apart, any heading) for the outdoor head: train for its ranking, val2 for its
-  # calibration and free-space stage; val (the `revisit` set) stays out of every fit, for check.py
-  $G --kind outdoor --split train --pairs 120 --seed 50000 --bin revisit --out datasets/train_revisit/outdoor_revisit
-  $G --kind outdoor --split val --pairs 60 --seed 60000 --bin revisit --out datasets/val_revisit2/outdoor_revisit
+  # the revisit val set (seed 50000) stays out of every fit, for check.py
   $G --kind outdoor --split val --pairs 60 --seed 50000 --bin revisit --out datasets/val_revisit/outdoor_revisit
   # object scans with the wave relief (the generator before 2026-12-16, byte-identical with --relief waves),
   # which the shipped object head is calibrated on
