@@ -72,6 +72,10 @@ class Config:
     # what ranks the candidates for the δ shortlist: cc (correspondence count), msac (the truncated
     # quadratic sum, a softer count) or nms (CC order, near-duplicate poses after every distinct one)
     shortlist_prescore: str = "cc"
+    # the m candidates the raw Deep-PE network rates highest also join the shortlist (0 = off); the network
+    # then scores every candidate, not only the shortlisted ones: it ranks a correct pose first where the
+    # pre-score leaves it out (generated LiDAR revisits), and the head still judges a shortlist of δ·|H| + ≤ m
+    shortlist_raw_top: int = 0
     lambda_: float = 0.5
     k: int = 16
     t_factor: float = 2.0
@@ -247,6 +251,8 @@ class Config:
         need(self.count_gemm in COUNT_GEMM_PATHS, "count_gemm", f"must be one of {', '.join(COUNT_GEMM_PATHS)}")
         need(isinstance(self.calibration, str), "calibration", "must be auto, none or a trust-head file")
         need(0.0 < self.delta <= 1.0, "delta", "must be in (0, 1]")
+        need(isinstance(self.shortlist_raw_top, int) and 0 <= self.shortlist_raw_top <= 10_000, "shortlist_raw_top",
+             "must be an integer in [0, 10000] (0 = off)")
         need(0.0 <= self.lambda_ <= 1.0, "lambda", "must be in [0, 1]")
         need(1 <= self.k <= 128, "k", "must be in [1, 128]")
         need(self.t > 0, "t", "must be > 0")
@@ -337,9 +343,13 @@ def preset(name: str = "indoor", **overrides: Any) -> Config:
         # max_correspondences 5000: on the held-out generated revisit val set a correct candidate in 85 vs
         # 70 % of the pairs and RR 85 vs 72 % (with the head fitted at 5000, revisits included), every
         # wrong answer flagged, for ~1.6x the time (SC2-PCR's N x N stages; docs/findings.md).
+        # shortlist_raw_top 5: the CC shortlist dropped the correct pose of 1-4 generated revisit pairs
+        # that the network ranked first or second of all 1000; with the network's top 5 added, held-out
+        # revisit val RR 86.7 -> 90.0 % and val2 81.7 -> 85.0 %, every wrong answer flagged and no correct
+        # one, for ~25 ms more scoring a pair (docs/design.md).
         cfg = Config(preset="outdoor", voxel_size=0.30, refine_factor=4.0, nms_radius_factor=2.0,
                      k1=40, k2=30, n_pow=20, max_keypoints=8000, d_thr_factor=2.0, max_violation=0.10,
-                     features="learned", max_correspondences=5000)
+                     features="learned", max_correspondences=5000, shortlist_raw_top=5)
     elif name == "object":
         # Every threshold is a multiple of the voxel, so an object scan is the indoor pipeline at 2 mm.
         # (free_space_screen + parallel_scanner_fallback: measured on the real dev set, not taken; see

@@ -55,8 +55,16 @@ class Evaluator:
     def __init__(self, config: Config):
         self.config = config
 
-    def score(self, candidates: Candidates, ctx: PairContext) -> Scores:  # pragma: no cover - interface
-        raise NotImplementedError
+    def score(self, candidates: Candidates, ctx: PairContext, raw: Optional[np.ndarray] = None) -> Scores:
+        """``raw``: these candidates' ``raw_scores``, already computed (only evaluators that have them)."""
+        raise NotImplementedError  # pragma: no cover - interface
+
+    def raw_scores(self, candidates: Candidates, ctx: PairContext,
+                   timings: Optional[dict] = None) -> Optional[np.ndarray]:
+        """A learned evaluator's own score of every candidate before any head (None: it has none); the
+        pipeline's ``shortlist_raw_top`` adds the best of them to the shortlist.
+        """
+        return None
 
     has_free_space_stage = False     # chosen_confidence uses the violation (the pipeline may re-rank by it)
     screens_by_free_space = False    # the pipeline may drop candidates in free space before scoring

@@ -167,12 +167,26 @@ def shortlist(cc: np.ndarray, config: Config, num_hypotheses: int = 0, msac: Opt
     return np.concatenate([keep, np.arange(n, len(cc))]).astype(np.int64)
 
 
-def shortlist_of(prep: Prepared, config: Optional[Config] = None, num_hypotheses: Optional[int] = None) -> np.ndarray:
-    """``shortlist`` of a prepared pair (its own config unless one is given)."""
+def with_raw_top(sl: np.ndarray, raw: Optional[np.ndarray], m: int) -> np.ndarray:
+    """``sl`` followed by the ``m`` candidates of highest ``raw`` network score that it lacks (ties: lower
+    index first). A correct pose with a low count but the network's best score is then still judged.
+    """
+    if m <= 0 or raw is None or len(raw) == 0:
+        return sl
+    top = np.argsort(-np.asarray(raw, np.float64), kind="stable")[:m]
+    extra = top[~np.isin(top, sl)]
+    return np.concatenate([sl, extra]).astype(np.int64)
+
+
+def shortlist_of(prep: Prepared, config: Optional[Config] = None, num_hypotheses: Optional[int] = None,
+                 raw: Optional[np.ndarray] = None) -> np.ndarray:
+    """``shortlist`` of a prepared pair (its own config unless one is given); with ``raw`` (the raw network
+    score of every candidate) and ``shortlist_raw_top`` > 0, its best ``shortlist_raw_top`` join it.
+    """
     cfg = config or prep.ctx.config
     n = prep.num_hypotheses if num_hypotheses is None else num_hypotheses
     msac = msac_of(prep) if cfg.shortlist_prescore == "msac" else None
-    return shortlist(prep.cc, cfg, n, msac, prep.candidates)
+    return with_raw_top(shortlist(prep.cc, cfg, n, msac, prep.candidates), raw, cfg.shortlist_raw_top)
 
 
 def select(prep: Prepared, evaluator: Evaluator, config: Optional[Config] = None) -> Result:
@@ -197,16 +211,22 @@ def _select(prep: Prepared, evaluator: Evaluator, cfg: Config) -> Result:
         timings.setdefault("refine", 0.0)
         return fail_result
     t0 = time.perf_counter()
+    raw_all, raw_ms = None, {}
+    if cfg.shortlist_raw_top > 0:                # the network scores every candidate; its best join
+        raw_all = evaluator.raw_scores(prep.candidates, ctx, raw_ms)
+    pre_ms = _ms(t0)
+    t0 = time.perf_counter()
     pv = _pair_visibility(ctx, cfg)
-    sl, screened, pv = _screen(shortlist_of(prep, cfg), prep, pv, evaluator, cfg)
+    sl, screened, pv = _screen(shortlist_of(prep, cfg, raw=raw_all), prep, pv, evaluator, cfg)
     timings["visibility"] = _ms(t0)              # range images (memoised per pair and target)
     t0 = time.perf_counter()
     sub = prep.candidates.subset(sl)
-    scores = evaluator.score(sub, ctx)
-    for stage, ms in scores.timings_ms.items():
-        timings[f"evaluation.{stage}"] = float(ms)    # e.g. Deep-PE's extract / encode / score
+    scores = evaluator.score(sub, ctx) if raw_all is None else evaluator.score(sub, ctx, raw=raw_all[sl])
+    for stage, ms in list(raw_ms.items()) + list(scores.timings_ms.items()):
+        key = f"evaluation.{stage}"                   # e.g. Deep-PE's extract / encode / score
+        timings[key] = timings.get(key, 0.0) + float(ms)
     order = np.lexsort((np.arange(len(sl)), -scores.score))     # ties → higher-CC (earlier) candidate
-    timings["evaluation"] = _ms(t0)
+    timings["evaluation"] = _ms(t0) + pre_ms
 
     def refined(j: int) -> np.ndarray:
         T0 = scores.refined[j] if scores.refined is not None else prep.candidates.T[int(sl[j])]

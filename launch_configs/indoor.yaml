@@ -7,6 +7,7 @@ register_node:
     voxel_size: 0.05          # m
     delta: 0.4                # fraction of candidates the evaluator scores, (0, 1]
     shortlist_prescore: cc    # what ranks the candidates for the delta shortlist: cc | msac | nms
+    shortlist_raw_top: 0      # the raw network's top m join the shortlist (0 = off; scores every candidate)
     k: 16                     # Deep-PE neighbours per point
     t: 0.0                    # m, Deep-PE neighbour threshold; 0 = 2 x voxel_size
     lambda: 0.5               # confidence below this = failure

@@ -64,7 +64,7 @@ def main(argv=None) -> int:
         n = len(c)
         conf = ev.score(c, prep.ctx).confidence if n else np.zeros(0)
         ok = is_success(c.T, p["T"], kind, voxel=cfg.voxel_size) if n else np.zeros(0, bool)
-        sl = shortlist_of(prep, cfg, 0) if n else np.zeros(0, np.int64)
+        sl = shortlist_of(prep, cfg, 0, raw=conf) if n else np.zeros(0, np.int64)   # with shortlist_raw_top
         msac = msac_of(prep)
         out.parent.mkdir(parents=True, exist_ok=True)
         np.savez(out, R=c.R, t=c.t, cc=prep.cc, msac=msac, conf=conf, ok=ok, shortlist=sl, T_gt=p["T"],

@@ -203,16 +203,27 @@ class DeepPEEvaluator(Evaluator):
         cfg = ctx.config
         return ("deep_pe/target", self._token, float(cfg.t), int(cfg.k), str(self.device))
 
-    def score(self, candidates: Candidates, ctx) -> Scores:
+    def raw_scores(self, candidates: Candidates, ctx, timings: dict | None = None) -> np.ndarray:
+        """The network's confidence of every candidate (no head); ``timings`` gets extract / encode / score."""
+        timings = {} if timings is None else timings
         if len(candidates) == 0:
-            return Scores(score=np.zeros(0), confidence=np.zeros(0))
-        timings: dict = {}
+            return np.zeros(0)
         geom, code = self.prepare(ctx, timings)
         t0 = time.perf_counter()
         conf = self._predict(geom, code, np.asarray(candidates.R), np.asarray(candidates.t), ctx.config)
-        timings["score"] = (time.perf_counter() - t0) * 1e3
-        if not np.isfinite(conf).all():     # never hand NaN to the selector
-            conf = np.nan_to_num(conf, nan=0.0)
+        timings["score"] = timings.get("score", 0.0) + (time.perf_counter() - t0) * 1e3
+        return np.nan_to_num(conf, nan=0.0) if not np.isfinite(conf).all() else conf   # never NaN to a selector
+
+    def score(self, candidates: Candidates, ctx, raw: np.ndarray | None = None) -> Scores:
+        if len(candidates) == 0:
+            return Scores(score=np.zeros(0), confidence=np.zeros(0))
+        timings: dict = {}
+        if raw is None:
+            conf = self.raw_scores(candidates, ctx, timings)
+        else:
+            if len(raw) != len(candidates):
+                raise ValueError(f"raw: {len(raw)} scores for {len(candidates)} candidates")
+            conf = np.asarray(raw, np.float64)
         if self.head is None:
             return Scores(score=conf, confidence=conf.copy(), timings_ms=timings, raw_confidence=conf.copy())
         t0 = time.perf_counter()

@@ -49,7 +49,8 @@ class Param:
 
 PARAMS: Tuple[Param, ...] = (
     Param("config", str, "Preset the other pipeline parameters start from; setting it resets "
-          "voxel_size, delta, k, t, lambda, max_correspondences, shortlist_prescore, features, candidate_sources and "
+          "voxel_size, delta, k, t, lambda, max_correspondences, shortlist_prescore, shortlist_raw_top, features, "
+          "candidate_sources and "
           "max_violation to the preset's values.",
           field="preset", choices=PRESETS),
     Param("voxel_size", float, "Down-sampling voxel (m); every metric threshold scales with it.",
@@ -60,6 +61,9 @@ PARAMS: Tuple[Param, ...] = (
           "count), msac (truncated quadratic sum of the residuals) or nms (CC order, near-duplicate poses within "
           "5 deg and 3 voxels of a better-counted one last).", field="shortlist_prescore", choices=PRESCORES,
           preset_derived=True),
+    Param("shortlist_raw_top", int, "The m candidates the raw Deep-PE network rates highest also join the delta "
+          "shortlist (0 = off); Deep-PE then scores every candidate first, which costs scoring time.",
+          field="shortlist_raw_top", range=(0, 10_000), preset_derived=True),
     Param("k", int, "Deep-PE neighbours per point.", field="k", range=(1, 128), preset_derived=True),
     Param("t", float, "Deep-PE neighbour distance threshold (m); 0 = auto (t_factor x voxel_size).",
           field="t_m", range=(0.0, 100.0), preset_derived=True),

@@ -47,6 +47,7 @@ class BenchOptions:
     extra_weights: Dict[str, str] = field(default_factory=dict)   # row name → Deep-PE weights file
     max_correspondences: Optional[int] = None
     features: Optional[str] = None   # matching descriptor for every preset (None: each preset's own)
+    shortlist_raw_top: Optional[int] = None   # Config.shortlist_raw_top for every preset (None: each preset's own)
     use_sensor: bool = True          # False: ignore the pair files' sensors (no free-space reasoning)
     progress: bool = True
 
@@ -56,6 +57,8 @@ class BenchOptions:
             d.pop(k)
         if d["features"] is None:       # the default; left out so records of earlier runs still resume
             d.pop("features")
+        if d["shortlist_raw_top"] is None:      # likewise
+            d.pop("shortlist_raw_top")
         if d["use_sensor"]:          # the default; left out so records of earlier runs still resume
             d.pop("use_sensor")
         d["models"] = self.models_digest()
@@ -137,6 +140,8 @@ def _pair_record(pair: dict, set_name: str, opts: BenchOptions, evs: _Evaluators
         overrides["max_correspondences"] = opts.max_correspondences
     if opts.features:
         overrides["features"] = opts.features
+    if opts.shortlist_raw_top is not None:
+        overrides["shortlist_raw_top"] = opts.shortlist_raw_top
     cfg = preset(kind, **overrides)
     voxel = float(pair.get("voxel", np.nan))
 
@@ -183,6 +188,8 @@ def _pair_record(pair: dict, set_name: str, opts: BenchOptions, evs: _Evaluators
         m["total_ms"] = sum(prep.timings_ms.values()) + m["evaluation_ms"] + m["refine_ms"]
         if res.best >= 0 and len(res.shortlist):
             m["chosen_correct"] = bool(ok_cands[res.best])
+            if row == "deep_pe" and cfg.shortlist_raw_top > 0:     # the shortlist Deep-PE really judged
+                rec["oracle_in_shortlist"] = bool(ok_cands[res.shortlist].any())
         # RR vs δ: per-candidate scores are independent of each other, so score everything once and
         # re-run only the choice for every δ (FS-TCD keeps its own top-50 shortlist and is skipped).
         if row != "fs_tcd" and len(cands):
@@ -378,6 +385,9 @@ def add_cli(subparsers) -> None:
     p.add_argument("--max-correspondences", type=int, help="override the presets' correspondence cap")
     p.add_argument("--features", choices=FEATURES,
                    help="matching descriptor for every preset (default: each preset's own)")
+    p.add_argument("--shortlist-raw-top", type=int, metavar="M",
+                   help="the M candidates the raw Deep-PE network rates highest join every shortlist "
+                        "(default: each preset's own shortlist_raw_top)")
     p.add_argument("--no-sensor", action="store_true",
                    help="ignore the sensor recorded in the pair files (fsv unavailable, no visibility channel)")
     p.add_argument("--quiet", action="store_true", help="no progress bar")
@@ -399,6 +409,7 @@ def run_cli(args) -> int:
                         peers=[p for p in args.peers.split(",") if p], delta=args.delta,
                         lambdas=_floats(args.lambdas), deltas=_floats(args.deltas), limit=args.limit, pairs=args.pairs,
                         extra_weights=extra, max_correspondences=args.max_correspondences, features=args.features,
-                        use_sensor=not args.no_sensor, progress=not args.quiet)
+                        shortlist_raw_top=args.shortlist_raw_top, use_sensor=not args.no_sensor,
+                        progress=not args.quiet)
     print(run_bench(opts, workers=args.workers, address=args.ray_address))
     return 0
