@@ -75,22 +75,13 @@ def test_raw_top_is_validated_and_is_a_node_parameter_and_a_flag():
 
 
 def _room_pair():
+    from scenes import room
+
     from deep_pe_ros.geometry import make_T
 
-    rng = np.random.default_rng(0)
-    n = 3200
-    parts = [np.c_[rng.uniform(0, 4, (n // 4, 2)), np.zeros(n // 4)],
-             np.c_[np.zeros(n // 8), rng.uniform(0, 4, n // 8), rng.uniform(0, 2, n // 8)],
-             np.c_[rng.uniform(0, 4, n // 8), np.zeros(n // 8), rng.uniform(0, 2, n // 8)]]
-    for _ in range(8):
-        lo, size = np.r_[rng.uniform(0.3, 3.3, 2), 0.0], rng.uniform(0.2, 0.7, 3)
-        for ax, side in ((0, 0), (0, 1), (1, 0), (1, 1), (2, 1)):
-            face = rng.uniform(0, 1, (n // 80, 3))
-            face[:, ax] = side
-            parts.append(lo + face * size)
-    src = np.concatenate(parts)
+    src = room()
     T = make_T(rotation_about(np.array([0.2, 0.1, 1.0]), 0.6), np.array([0.4, -0.3, 0.1]))
-    tgt = src @ T[:3, :3].T + T[:3, 3] + rng.normal(0, 0.005, src.shape)
+    tgt = src @ T[:3, :3].T + T[:3, 3] + np.random.default_rng(1).normal(0, 0.005, src.shape)
     return src.astype(np.float32), tgt.astype(np.float32), T
 
 

@@ -9,6 +9,7 @@ import sys
 
 import numpy as np
 import pytest
+from scenes import room
 
 from deep_pe_ros import sc2pcr, sources
 from deep_pe_ros.config import ConfigError, preset
@@ -20,24 +21,9 @@ from deep_pe_ros.structures import Candidates
 ALL = "sc2pcr,kiss_matcher,ransac"
 
 
-def _room(seed: int = 0, n: int = 3200) -> np.ndarray:
-    """A floor, two walls and eight boxes (their visible faces): structure for FPFH and KISS-Matcher."""
-    rng = np.random.default_rng(seed)
-    parts = [np.c_[rng.uniform(0, 4, (n // 4, 2)), np.zeros(n // 4)],
-             np.c_[np.zeros(n // 8), rng.uniform(0, 4, n // 8), rng.uniform(0, 2, n // 8)],
-             np.c_[rng.uniform(0, 4, n // 8), np.zeros(n // 8), rng.uniform(0, 2, n // 8)]]
-    for _ in range(8):
-        lo, size = np.r_[rng.uniform(0.3, 3.3, 2), 0.0], rng.uniform(0.2, 0.7, 3)
-        for ax, side in ((0, 0), (0, 1), (1, 0), (1, 1), (2, 1)):
-            face = rng.uniform(0, 1, (n // 80, 3))
-            face[:, ax] = side
-            parts.append(lo + face * size)
-    return np.concatenate(parts)
-
-
 @pytest.fixture(scope="module")
 def pair():
-    src = _room()
+    src = room()
     T = make_T(rotation_about(np.array([0.2, 0.1, 1.0]), 0.6), np.array([0.4, -0.3, 0.1]))
     rng = np.random.default_rng(1)
     tgt = src @ T[:3, :3].T + T[:3, 3] + rng.normal(0, 0.005, src.shape)
