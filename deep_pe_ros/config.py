@@ -346,7 +346,7 @@ def preset(name: str = "indoor", **overrides: Any) -> Config:
         # shortlist_raw_top 5: the CC shortlist dropped the correct pose of 1-4 generated revisit pairs
         # that the network ranked first or second of all 1000; with the network's top 5 added, held-out
         # revisit val RR 86.7 -> 90.0 % and val2 81.7 -> 85.0 %, every wrong answer flagged and no correct
-        # one, for ~25 ms more scoring a pair (docs/design.md).
+        # one, for 60-75 ms more scoring a pair (1000 poses instead of 400; docs/design.md).
         cfg = Config(preset="outdoor", voxel_size=0.30, refine_factor=4.0, nms_radius_factor=2.0,
                      k1=40, k2=30, n_pow=20, max_keypoints=8000, d_thr_factor=2.0, max_violation=0.10,
                      features="learned", max_correspondences=5000, shortlist_raw_top=5)
