@@ -90,9 +90,12 @@ def test_preset_files_match_their_presets_where_both_set_a_value():
         path = Path(__file__).resolve().parents[1] / "launch_configs" / f"{name}.yaml"
         values = yaml.safe_load(path.read_text())["register_node"]["ros__parameters"]
         cfg = preset(values["config"])
-        for key in ("max_correspondences", "features", "candidate_sources", "delta", "k", "blas_threads"):
+        for key in ("max_correspondences", "features", "candidate_sources", "delta", "shortlist_prescore",
+                    "shortlist_raw_top", "k", "blas_threads"):
             assert values[key] == getattr(cfg, key), (name, key)
     assert preset("outdoor").max_correspondences == 5000 and preset("indoor").max_correspondences == 2500
+    assert (preset("outdoor").shortlist_raw_top, preset("indoor").shortlist_raw_top,
+            preset("object").shortlist_raw_top) == (5, 0, 0)
 
 
 def test_unchanged_target_is_described_once(real_pair, one_torch_thread):
