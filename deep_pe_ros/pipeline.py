@@ -222,9 +222,8 @@ def _select(prep: Prepared, evaluator: Evaluator, cfg: Config) -> Result:
     t0 = time.perf_counter()
     sub = prep.candidates.subset(sl)
     scores = evaluator.score(sub, ctx) if raw_all is None else evaluator.score(sub, ctx, raw=raw_all[sl])
-    for stage, ms in list(raw_ms.items()) + list(scores.timings_ms.items()):
-        key = f"evaluation.{stage}"                   # e.g. Deep-PE's extract / encode / score
-        timings[key] = timings.get(key, 0.0) + float(ms)
+    for stage, ms in {**raw_ms, **scores.timings_ms}.items():
+        timings[f"evaluation.{stage}"] = float(ms)    # e.g. Deep-PE's extract / encode / score / trust
     order = np.lexsort((np.arange(len(sl)), -scores.score))     # ties → higher-CC (earlier) candidate
     timings["evaluation"] = _ms(t0) + pre_ms
 

@@ -7,6 +7,7 @@ the other way round) fails here instead of shipping a stale number.
 
 from __future__ import annotations
 
+import functools
 import json
 import re
 from pathlib import Path
@@ -35,6 +36,7 @@ def _table() -> list[list[str]]:
             if line.startswith("| ") and not line.startswith("| data set") and "---" not in line]
 
 
+@functools.cache
 def _records(folder: str) -> list[dict]:
     path = REPO / "benchmarks" / folder / "records.jsonl"
     return [r for r in map(json.loads, path.read_text().splitlines()) if "methods" in r]

@@ -74,17 +74,6 @@ def test_raw_top_is_validated_and_is_a_node_parameter_and_a_flag():
     assert register_config(args).shortlist_raw_top == 5
 
 
-def _room_pair():
-    from scenes import room
-
-    from deep_pe_ros.geometry import make_T
-
-    src = room()
-    T = make_T(rotation_about(np.array([0.2, 0.1, 1.0]), 0.6), np.array([0.4, -0.3, 0.1]))
-    tgt = src @ T[:3, :3].T + T[:3, 3] + np.random.default_rng(1).normal(0, 0.005, src.shape)
-    return src.astype(np.float32), tgt.astype(np.float32), T
-
-
 def test_a_correct_pose_left_out_by_the_counts_is_chosen_when_the_network_rates_it_best():
     """Nine wrong poses with the highest counts and one correct pose: a shortlist of one keeps a wrong
     pose; with shortlist_raw_top = 1 the network's best (the correct pose) is judged too and chosen.
@@ -92,11 +81,13 @@ def test_a_correct_pose_left_out_by_the_counts_is_chosen_when_the_network_rates_
     """
     import dataclasses
 
+    from scenes import room_pair
+
     from deep_pe_ros.geometry import make_T
     from deep_pe_ros.metrics import is_success
     from deep_pe_ros.pipeline import Pipeline, prepare, select
 
-    src, tgt, T = _room_pair()
+    src, tgt, T = room_pair(shuffle=False)
     cfg = preset("indoor", delta=0.1)
     prep = prepare(src, tgt, cfg)
     good = prep.candidates.T[is_success(prep.candidates.T, T, "indoor")][:1]

@@ -9,7 +9,7 @@ import sys
 
 import numpy as np
 import pytest
-from scenes import room
+from scenes import room_pair
 
 from deep_pe_ros import sc2pcr, sources
 from deep_pe_ros.config import ConfigError, preset
@@ -23,11 +23,7 @@ ALL = "sc2pcr,kiss_matcher,ransac"
 
 @pytest.fixture(scope="module")
 def pair():
-    src = room()
-    T = make_T(rotation_about(np.array([0.2, 0.1, 1.0]), 0.6), np.array([0.4, -0.3, 0.1]))
-    rng = np.random.default_rng(1)
-    tgt = src @ T[:3, :3].T + T[:3, 3] + rng.normal(0, 0.005, src.shape)
-    return src.astype(np.float32), tgt[rng.permutation(len(tgt))].astype(np.float32), T
+    return room_pair()
 
 
 @pytest.fixture(scope="module")

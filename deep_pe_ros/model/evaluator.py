@@ -211,7 +211,7 @@ class DeepPEEvaluator(Evaluator):
         geom, code = self.prepare(ctx, timings)
         t0 = time.perf_counter()
         conf = self._predict(geom, code, np.asarray(candidates.R), np.asarray(candidates.t), ctx.config)
-        timings["score"] = timings.get("score", 0.0) + (time.perf_counter() - t0) * 1e3
+        timings["score"] = (time.perf_counter() - t0) * 1e3
         return np.nan_to_num(conf, nan=0.0) if not np.isfinite(conf).all() else conf   # never NaN to a selector
 
     def score(self, candidates: Candidates, ctx, raw: np.ndarray | None = None) -> Scores:
