@@ -9,7 +9,8 @@
    Deep-PE again with ``blas_threads: -1`` (numpy's BLAS pool left as it is: what ``auto`` saves).
 2. The first ``--pairs`` pairs of the generated ``indoor_lo`` test set: median total per pair of the
    same three, and how many each registers.
-3. SC2-PCR time against the correspondence budget N (2500, 5000, 8000) on the real pair at 2.5 cm, and at
+3. SC2-PCR time against the correspondence budget N (2500, 5000, 8000) on the real pair at 2.5 cm (with the
+   first power iteration as chosen and forced dense), and at
    N = 2500 with each count-GEMM path forced (``deep_pe_ros/kernels.py`` picks one per machine).
 4. With ``--node``: the node's latency on the real pair (``deep_pe_ros.tools.soak --latency``): the second
    and later pairs reuse the unchanged target's features.
@@ -136,23 +137,34 @@ def generated(n_pairs: int) -> list:
 
 
 def budgets(repeats: int) -> list:
+    """SC2-PCR against N, with the first power iteration as chosen (sparse on the CPU from
+    ``sc2pcr.SPARSE_POWER_MIN_N``) and forced dense, and whether the two give the same candidates.
+    """
     from deep_pe_ros import sc2pcr
     from deep_pe_ros.config import preset
     from deep_pe_ros.pipeline import prepare
 
     z = np.load(REAL)
     out = ["SC2-PCR against the correspondence budget N (real pair at 2.5 cm, CC), median of "
-           f"{repeats}, ms:", "", "| N | candidates | SC2-PCR |", "|---|---|---|"]
+           f"{repeats}, ms; the first power iteration as chosen, and dense:", "",
+           "| N | candidates | SC2-PCR | power iteration | SC2-PCR, dense power iteration | same candidates |",
+           "|---|---|---|---|---|---|"]
     for n in (2500, 5000, 8000):
         cfg = preset("indoor", evaluator="cc", voxel_size=0.025, max_correspondences=n)
         corr = prepare(z["src"], z["tgt"], cfg).ctx.corr
-        ts = []
-        for _ in range(repeats):
-            t0 = time.perf_counter()
-            c = sc2pcr.generate(corr.P, corr.Q, cfg.d_thr, cfg.nms_radius, cfg.seed_ratio, cfg.k1, cfg.k2,
-                                cfg.n_pow, device=cfg.device)
-            ts.append((time.perf_counter() - t0) * 1e3)
-        out.append(f"| {len(corr)} | {len(c)} | {np.median(ts):.0f} |")
+        med, cands = {}, {}
+        for power in ("auto", "dense"):
+            ts = []
+            for _ in range(repeats):
+                t0 = time.perf_counter()
+                cands[power] = sc2pcr.generate(corr.P, corr.Q, cfg.d_thr, cfg.nms_radius, cfg.seed_ratio, cfg.k1,
+                                               cfg.k2, cfg.n_pow, device=cfg.device, power=power)
+                ts.append((time.perf_counter() - t0) * 1e3)
+            med[power] = float(np.median(ts))
+        a, d = cands["auto"], cands["dense"]
+        same = bool(np.array_equal(a.R, d.R) and np.array_equal(a.t, d.t))
+        path = sc2pcr.power_path(len(corr), "cpu")
+        out.append(f"| {len(corr)} | {len(a)} | {med['auto']:.0f} | {path} | {med['dense']:.0f} | {same} |")
     return out
 
 

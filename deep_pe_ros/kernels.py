@@ -11,8 +11,8 @@ So the path is chosen per machine and device, once per process:
 - a forced path (``count_gemm: int8 | float32 | sparse``, or ``DEEP_PE_COUNT_GEMM``) is taken as it is;
 - otherwise a one-time probe (tens of ms) times the dense kernels on a representative shape (int8 only
   where the CPU has an int8 dot-product unit: VNNI, AMX, or a GPU), picks the faster dense one, and
-  measures the density below which the sparse product beats it; each call then takes the sparse path
-  when its rows are sparser than that.
+  times the sparse product at two row densities to find the density below which it beats that one
+  (its fixed cost included); each call then takes the sparse path when its rows are sparser than that.
 Every path gives identical counts, so the choice changes speed only.
 
 numpy's BLAS (the OpenBLAS that numpy and scipy wheels bundle) keeps its own thread pool, whose idle
@@ -41,6 +41,8 @@ ENV = "DEEP_PE_COUNT_GEMM"
 INT8_FLAGS = ("amx_int8", "avx512_vnni", "avx_vnni", "asimddp", "i8mm")
 PROBE_SHAPE = (256, 1024, 1024)      # m × k @ k × n: one seed chunk against a mid-sized correspondence set
 PROBE_DENSITY = 0.05                 # of the probe's rows: the tight compatibility of a low-overlap pair
+SPARSE_LOW_DENSITY = 0.01            # the sparse product is timed at this row density too (its fixed cost)
+SPARSE_LOW = "sparse@1%"             # its key in the probe's timings
 
 
 @dataclass
@@ -90,12 +92,26 @@ def fastest(timings_ms: Dict[str, float]) -> str:
 
 
 def sparse_crossover(timings_ms: Dict[str, float], density: float = PROBE_DENSITY) -> float:
-    """The row density below which the sparse product beats the fastest dense one: its time grows with
-    the density (``density`` in the probe), the dense times do not.
+    """The row density below which the sparse product beats the fastest dense one: the dense times do not
+    depend on the density, the sparse one grows with it.
+
+    With the sparse product timed at two densities (``density`` and ``SPARSE_LOW`` in the probe) its time
+    is a + b·density: the fixed part a (the CSR conversion, the call) decides small products, and where a
+    alone exceeds the dense time sparse never wins. (The former rule, time ∝ density, read a VNNI CPU's
+    probe as "sparse below 1.8 %", and at N = 5000 the sparse product then took 40-90 ms a seed chunk
+    where int8 took 13.) With one density only, that proportional rule stays.
     """
     if "sparse" not in timings_ms or timings_ms["sparse"] <= 0:
         return 0.0
-    return density * timings_ms[fastest(timings_ms)] / timings_ms["sparse"]
+    dense = timings_ms[fastest(timings_ms)]
+    low = timings_ms.get(SPARSE_LOW)
+    if low is None or low <= 0 or SPARSE_LOW_DENSITY >= density:
+        return density * dense / timings_ms["sparse"]
+    slope = (timings_ms["sparse"] - low) / (density - SPARSE_LOW_DENSITY)
+    fixed = low - slope * SPARSE_LOW_DENSITY
+    if slope <= 0:                                   # no measurable growth: the fixed part decides
+        return 1.0 if fixed < dense else 0.0
+    return float(min(1.0, max(0.0, (dense - fixed) / slope)))
 
 
 def _int8_mm(A, B):
@@ -127,29 +143,34 @@ KERNELS: Dict[str, Callable] = {"int8": _int8_mm, "float32": _float32_mm, "spars
 
 def measure(device, shape=PROBE_SHAPE, repeats: int = 3, paths=tuple(KERNELS)) -> Dict[str, float]:
     """Best-of-``repeats`` wall time (ms) of each of ``paths`` on random 0/1 matrices of ``shape`` (rows
-    of density ``PROBE_DENSITY``); a path that raises (no int8 kernel for this device or shape) is left out.
+    of density ``PROBE_DENSITY``; the sparse path also at ``SPARSE_LOW_DENSITY``, key ``SPARSE_LOW``); a
+    path that raises (no int8 kernel for this device or shape) is left out.
     """
     import torch
 
     m, k, n = shape
     g = torch.Generator().manual_seed(0)
-    A = (torch.rand(m, k, generator=g) < PROBE_DENSITY).to(torch.int8).to(device)
+    u = torch.rand(m, k, generator=g)
+    A = (u < PROBE_DENSITY).to(torch.int8).to(device)
     B = (torch.rand(k, n, generator=g) < PROBE_DENSITY).to(torch.int8).to(device)
+    runs = [(name, name, A) for name in paths]
+    if "sparse" in paths:                           # and at a low density: its fixed cost
+        runs.append((SPARSE_LOW, "sparse", (u < SPARSE_LOW_DENSITY).to(torch.int8).to(device)))
     out = {}
-    for name in paths:
+    for key, name, A_ in runs:
         fn = KERNELS[name]
         try:
-            fn(A[:32], B[:, :64])                       # first-call costs out of the timing
+            fn(A_[:32], B[:, :64])                      # first-call costs out of the timing
             best = float("inf")
             for _ in range(repeats):
                 if device.type == "cuda":
                     torch.cuda.synchronize(device)
                 t0 = time.perf_counter()
-                fn(A, B)
+                fn(A_, B)
                 if device.type == "cuda":
                     torch.cuda.synchronize(device)
                 best = min(best, (time.perf_counter() - t0) * 1e3)
-            out[name] = best
+            out[key] = best
         except (RuntimeError, AttributeError, NotImplementedError):
             continue
     return out

@@ -8,6 +8,8 @@ N×N×N), and solved with spectrally weighted Kabsch, all seeds in one batch.
 
 from __future__ import annotations
 
+import warnings
+
 import numpy as np
 
 from .devices import resolve_device
@@ -22,6 +24,79 @@ def _pdist(X):
 
     X = X - X.mean(dim=0, keepdim=True)
     return torch.cdist(X, X)
+
+
+# SC2-PCR's first power iteration runs on a sparse (CSR) matrix on the CPU from this many correspondences:
+# there the dense N×N float32 matrix (100 MB at N = 5000) is read once per iteration from memory, while the
+# compatible pairs it holds are a few per cent of it. Below, the dense matrix mostly stays in the caches.
+SPARSE_POWER_MIN_N = 4000
+SPARSE_POWER_MAX_DENSITY = 0.3       # more compatible pairs than this: the dense product after all
+POWER_PATHS = ("auto", "dense", "sparse")
+BLOCK_ROWS = 256                     # rows of the distance matrices held at once (cache-sized)
+
+
+def power_path(n: int, device, forced: str = "auto") -> str:
+    """``dense`` or ``sparse`` for the N×N power iteration (``forced`` unless ``auto``)."""
+    if forced not in POWER_PATHS:
+        raise ValueError(f"power iteration path must be one of {', '.join(POWER_PATHS)}, not {forced!r}")
+    if forced != "auto":
+        return forced
+    return "sparse" if getattr(device, "type", str(device)) == "cpu" and n >= SPARSE_POWER_MIN_N else "dense"
+
+
+class Compatibility:
+    """What SC2-PCR reads from the two distance matrices, made one block of rows at a time.
+
+    ``C`` = |D_Q − D_P| (length consistency, pose-free), ``near`` = D_P < nms_radius (source-space NMS),
+    ``tight`` = C < d_thr / 2 as int8 (the second-order count's 0/1 matrix), and with ``sparse`` the
+    first-order soft compatibility max(0, 1 − C²/d_thr²) as CSR rows. D_P and D_Q are never held whole:
+    at N = 5000 they were two 100 MB matrices read and written by every elementwise pass. Each block's
+    distances are the rows of the full ``_pdist`` bit for bit (``test_exact_speedups.py``), and every
+    elementwise expression is the one the dense code applied, so C, near and tight are the same arrays.
+    """
+
+    def __init__(self, P, Q, d_thr: float, nms_radius: float, sparse: bool, block: int = BLOCK_ROWS):
+        import torch
+
+        N = len(P)
+        Pc = P - P.mean(dim=0, keepdim=True)
+        Qc = Q - Q.mean(dim=0, keepdim=True)
+        self.d_thr = float(d_thr)
+        self.C = torch.empty((N, N), dtype=P.dtype, device=P.device)
+        self.near = torch.empty((N, N), dtype=torch.bool, device=P.device)
+        tight = torch.empty((N, N), dtype=torch.bool, device=P.device)
+        self.tight = tight.view(torch.int8)             # the same bytes: 0/1 as int8, no copy
+        cols, vals, counts = [], [], []
+        for i in range(0, N, block):
+            dp = torch.cdist(Pc[i:i + block], Pc)
+            c = torch.sub(torch.cdist(Qc[i:i + block], Qc), dp, out=self.C[i:i + block]).abs_()
+            torch.lt(dp, nms_radius, out=self.near[i:i + block])
+            torch.lt(c, 0.5 * d_thr, out=tight[i:i + block])
+            if sparse:
+                flat = torch.nonzero((c < d_thr).view(-1)).squeeze(1)      # row-major: CSR order
+                v = c.view(-1)[flat]
+                vals.append((v * v).mul_(-1.0 / (d_thr * d_thr)).add_(1.0).clamp_(min=0.0))
+                cols.append(flat % N)
+                counts.append(torch.bincount(flat // N, minlength=len(c)))
+        self.M = None
+        if sparse and sum(len(v) for v in vals) <= SPARSE_POWER_MAX_DENSITY * N * N:
+            crow = torch.zeros(N + 1, dtype=torch.int64, device=P.device)
+            torch.cumsum(torch.cat(counts), 0, out=crow[1:])
+            with warnings.catch_warnings():
+                warnings.simplefilter("ignore")    # torch: "Sparse CSR tensor support is in beta state"
+                self.M = torch.sparse_csr_tensor(crow, torch.cat(cols), torch.cat(vals), (N, N),
+                                                 check_invariants=False)
+
+    @property
+    def path(self) -> str:
+        return "dense" if self.M is None else "sparse"
+
+    def first_order(self):
+        """The first-order soft compatibility (diagonal kept = 1): CSR rows, or the dense N×N matrix."""
+        if self.M is not None:
+            return self.M
+        C = self.C
+        return (C * C).mul_(-1.0 / (self.d_thr * self.d_thr)).add_(1.0).clamp_(min=0.0)
 
 
 def _power_iteration(M, n_pow: int):
@@ -58,33 +133,39 @@ def _topk_key(sc2, cols, seed_cols, n: int, comp):
     return torch.where(cols == seed_cols[:, None], torch.full_like(key, torch.iinfo(dt).max), key)
 
 
-def _seed_scores(C, DP, d_thr: float, nms_radius: float, n_pow: int):
+def _seed_scores(comp: "Compatibility", n_pow: int, block: int = BLOCK_ROWS):
     """Seed scores x (leading eigenvector of the first-order soft compatibility, diagonal kept = 1) and,
     for NMS in source space, the largest x within ``nms_radius`` of each correspondence.
 
-    Overwrites DP (its N×N buffer becomes the NMS mask; no other N×N float is allocated for it), and
-    squares C by a product rather than ``pow``: both exactly the values of the plain expressions.
+    The dense matrix is the former expression, squared by a product rather than ``pow``; the sparse one
+    holds the same entries, and its products differ from the dense ones by float rounding only (the
+    order of the sums). NMS reads the boolean ``near`` a block at a time: where(near, x, 0) is the
+    x·[d < r] the dense code formed.
     """
-    M = (C * C).mul_(-1.0 / (d_thr * d_thr)).add_(1.0).clamp_(min=0.0)
+    import torch
+
+    M = comp.first_order()
     x = _power_iteration(M, n_pow)
     del M
-    neigh_max = DP.lt_(nms_radius).mul_(x[None, :]).amax(dim=1)     # x ≥ 0: x·[d < r] = where(d < r, x, 0)
+    zero = x.new_zeros(())
+    neigh_max = torch.cat([torch.where(comp.near[i:i + block], x[None, :], zero).amax(dim=1)
+                           for i in range(0, len(x), block)])
     return x, neigh_max
 
 
-def _consensus_sets(C, sd, d_thr: float, k1: int, chunk: int = 256, count_gemm: str = "auto"):
+def _consensus_sets(C, Ht, sd, d_thr: float, k1: int, chunk: int = 256, count_gemm: str = "auto"):
     """The k1 members of each seed's consensus set: top second-order compatibility SC²(s, j) = number
     of correspondences tightly (< d_thr/2) compatible with both s and j, over the j compatible with s.
 
-    One S×N GEMM of the tight relation, in chunks of seeds so the S×N count matrix never exists whole.
-    (A gathered sparse sum over each seed's compatible set was measured 5-10x slower on the CPU than
-    a float32 GEMM.) ``kernels.CountProduct`` runs it as an int8, a float32 or a sparse-rows product,
-    whichever is fastest on this machine for these rows; the counts are the same.
+    ``Ht``: the tight relation C < d_thr/2 as int8 (``Compatibility.tight``). One S×N GEMM of it, in
+    chunks of seeds so the S×N count matrix never exists whole. (A gathered sparse sum over each seed's
+    compatible set was measured 5-10x slower on the CPU than a float32 GEMM.) ``kernels.CountProduct``
+    runs it as an int8, a float32 or a sparse-rows product, whichever is fastest on this machine for
+    these rows; the counts are the same.
     """
     import torch
 
     N = C.shape[0]
-    Ht = (C < 0.5 * d_thr).to(torch.int8)
     cols = torch.arange(N, device=C.device)[None, :]
     out = torch.empty((len(sd), k1), dtype=torch.long, device=C.device)
     count = CountProduct(Ht, count_gemm)
@@ -98,8 +179,11 @@ def _consensus_sets(C, sd, d_thr: float, k1: int, chunk: int = 256, count_gemm: 
 
 def generate(P: np.ndarray, Q: np.ndarray, d_thr: float, nms_radius: float, seed_ratio: float = 0.2,
              k1: int = 30, k2: int = 20, n_pow: int = 10, device: str = "auto",
-             count_gemm: str = "auto") -> Candidates:
-    """All S = ⌊seed_ratio·N⌋ candidate poses (source → target) for correspondences P[i] ↔ Q[i]."""
+             count_gemm: str = "auto", power: str = "auto") -> Candidates:
+    """All S = ⌊seed_ratio·N⌋ candidate poses (source → target) for correspondences P[i] ↔ Q[i].
+
+    ``power``: the first power iteration's matrix, ``dense``, ``sparse`` or ``auto`` (:func:`power_path`).
+    """
     import torch
 
     N = len(P)
@@ -113,17 +197,18 @@ def generate(P: np.ndarray, Q: np.ndarray, d_thr: float, nms_radius: float, seed
     with torch.no_grad():
         Pt = torch.as_tensor(np.asarray(P, dtype=np.float32), device=dev)
         Qt = torch.as_tensor(np.asarray(Q, dtype=np.float32), device=dev)
-        DP = _pdist(Pt)
-        C = _pdist(Qt).sub_(DP).abs_()               # |D_P − D_Q|: length consistency, pose-free
-        x, neigh_max = _seed_scores(C, DP, d_thr, nms_radius, n_pow)    # consumes DP
-        del DP
+        comp = Compatibility(Pt, Qt, d_thr, nms_radius, power_path(N, dev, power) == "sparse")
+        C = comp.C
+        x, neigh_max = _seed_scores(comp, n_pow)
+        comp.near = comp.M = None
         masked = x * (x >= neigh_max)
         xs, ms = x.cpu().numpy(), masked.cpu().numpy()
         order = np.lexsort((np.arange(N), -xs, -ms))  # stable: local maxima, then raw score, then index
         seeds = order[:S].astype(np.int64)
         sd = torch.as_tensor(seeds, device=dev)
 
-        K1 = _consensus_sets(C, sd, d_thr, k1, count_gemm=count_gemm)
+        K1 = _consensus_sets(C, comp.tight, sd, d_thr, k1, count_gemm=count_gemm)
+        comp.tight = None
 
         # Stage 2: inside each k1 set, rank members by the anchor's row of the local second-order matrix.
         C1 = C[K1[:, :, None], K1[:, None, :]]        # S×k1×k1

@@ -89,19 +89,31 @@ def test_matching_and_sc2pcr_on_cuda_match_the_cpu():
     np.testing.assert_allclose(b.T, a.T, atol=1e-3)
 
 
+@pytest.mark.parametrize("block", [256, 100, 5000])
 @pytest.mark.parametrize("n,seed", [(600, 0), (1200, 1)])
-def test_seed_scores_equal_the_plain_expressions(n, seed):
+def test_blockwise_compatibility_and_seed_scores_equal_the_plain_expressions(n, seed, block):
+    """SC2-PCR builds C, the NMS mask and the tight relation a block of rows at a time (D_P and D_Q are
+    never held whole): the same arrays, and the same seed scores, as the full-matrix expressions.
+    """
     import torch
 
-    P, Q = _problem(n, 0.7, seed)[:2]           # 30 % inliers under a random pose
-    DP = sc2pcr._pdist(torch.as_tensor(P))
-    C = sc2pcr._pdist(torch.as_tensor(Q)).sub_(DP).abs_()
+    P, Q = (torch.as_tensor(a) for a in _problem(n, 0.7, seed)[:2])     # 30 % inliers under a random pose
+    DP = sc2pcr._pdist(P)
+    C = sc2pcr._pdist(Q).sub_(DP).abs_()
     d_thr, r = 0.1, 0.15
+    comp = sc2pcr.Compatibility(P, Q, d_thr, r, sparse=False, block=block)
+    assert torch.equal(comp.C, C) and torch.equal(comp.near, DP < r)
+    assert torch.equal(comp.tight, (C < 0.5 * d_thr).to(torch.int8)) and comp.path == "dense"
     M = torch.square(C).mul_(-1.0 / (d_thr * d_thr)).add_(1.0).clamp_(min=0.0)
     x_ref = sc2pcr._power_iteration(M, 10)
     nms_ref = torch.where(DP < r, x_ref[None, :], torch.zeros(())).amax(dim=1)
-    x, nms = sc2pcr._seed_scores(C, DP.clone(), d_thr, r, 10)
+    x, nms = sc2pcr._seed_scores(comp, 10, block=block)
     assert torch.equal(x, x_ref) and torch.equal(nms, nms_ref)
+    # The sparse matrix holds the same entries; its product differs from the dense one by rounding only.
+    sp = sc2pcr.Compatibility(P, Q, d_thr, r, sparse=True, block=block)
+    assert sp.path == "sparse" and torch.equal(sp.M.to_dense(), M) and torch.equal(sp.C, C)
+    xs, _ = sc2pcr._seed_scores(sp, 10, block=block)
+    torch.testing.assert_close(xs, x_ref, rtol=1e-5, atol=1e-7)
 
 
 @pytest.mark.parametrize("n", [50, 700])

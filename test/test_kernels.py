@@ -56,6 +56,29 @@ def test_sparse_rows_below_the_measured_crossover(sparse_ms, below):
     assert (f"sparse below {below:.1%}" in c.describe()) == bool(below)
 
 
+@pytest.mark.parametrize("timings,below", [
+    ({"float32": 100.0, "sparse": 50.0, kernels.SPARSE_LOW: 40.0}, 0.25),    # 37.5 ms fixed + 250 ms per unit
+    ({"int8": 0.9, "float32": 5.3, "sparse": 2.5, kernels.SPARSE_LOW: 1.1}, 0.0043),   # a VNNI CPU's probe
+    ({"int8": 0.5, "float32": 5.0, "sparse": 2.5, kernels.SPARSE_LOW: 1.0}, 0.0),     # fixed cost > int8
+    ({"float32": 10.0, "sparse": 3.0, kernels.SPARSE_LOW: 3.0}, 1.0),                 # flat and cheaper
+])
+def test_sparse_crossover_counts_the_fixed_cost(timings, below):
+    """Timed at two densities, the sparse product is a fixed cost plus a part that grows with the density:
+    where the fixed part alone exceeds the dense product, sparse rows never take the sparse path.
+    """
+    def timer(device, paths):         # as measure(): the sparse product at both densities when asked for
+        return {p: v for p, v in timings.items() if p in paths or (p == kernels.SPARSE_LOW and "sparse" in paths)}
+    c = kernels.decide(CPU, "auto", flags=frozenset({"avx512_vnni"}), timer=timer)
+    assert c.sparse_below == pytest.approx(below, abs=1e-4)
+    if below == 0.0:
+        assert c.path_for(1e-6) == c.path
+
+
+def test_the_probe_times_the_sparse_product_at_both_densities():
+    ms = kernels.measure(CPU, shape=(32, 64, 64), repeats=1, paths=("float32", "sparse"))
+    assert set(ms) == {"float32", "sparse", kernels.SPARSE_LOW}
+
+
 @pytest.mark.parametrize("path", ["int8", "float32", "sparse"])
 def test_a_forced_path_is_taken_without_a_probe(path):
     timer, calls = _fake_timer({"int8": 1.0, "float32": 100.0})
@@ -86,7 +109,8 @@ def test_cpu_flags_reads_cpuinfo(tmp_path):
 
 def test_the_real_measurement_times_both_paths_on_this_machine():
     ms = kernels.measure(CPU, shape=(32, 64, 64), repeats=1)
-    assert {"float32", "sparse"} <= set(ms) <= {"int8", "float32", "sparse"} and all(v > 0 for v in ms.values())
+    assert {"float32", "sparse"} <= set(ms) <= {"int8", "float32", "sparse", kernels.SPARSE_LOW}
+    assert all(v > 0 for v in ms.values())
 
 
 @pytest.mark.parametrize("m,k,n", [(5, 13, 7), (40, 1001, 999), (64, 2504, 600), (17, 8, 16)])

@@ -73,3 +73,35 @@ def test_weighted_kabsch_reflection_and_zero_weights():
     np.testing.assert_allclose(t2, np.ones(3), atol=1e-5)
     Rm, _ = weighted_kabsch(A, -A, np.ones(20))    # a mirror is not a rotation: det stays +1
     assert np.linalg.det(Rm) == pytest.approx(1.0)
+
+
+def test_power_iteration_path_rule():
+    import torch
+
+    cpu = torch.device("cpu")
+    assert sc2pcr.power_path(sc2pcr.SPARSE_POWER_MIN_N, cpu) == "sparse"
+    assert sc2pcr.power_path(sc2pcr.SPARSE_POWER_MIN_N - 1, cpu) == "dense"
+    assert sc2pcr.power_path(10_000, "cuda") == "dense"             # GPUs keep the dense product
+    assert sc2pcr.power_path(100, cpu, "sparse") == "sparse" and sc2pcr.power_path(10_000, cpu, "dense") == "dense"
+    with pytest.raises(ValueError, match="power iteration"):
+        sc2pcr.power_path(100, cpu, "csr")
+
+
+def test_sparse_power_iteration_gives_the_dense_candidates_and_is_repeatable():
+    """The sparse product differs from the dense one by float rounding only: seeds whose scores tie to
+    within that rounding may swap, the rest are the same seeds with the same poses, and both find the
+    true pose; two sparse runs agree exactly.
+    """
+    P, Q, R, t, inl = _problem(1500, 0.8, seed=11)
+    dense = sc2pcr.generate(P, Q, 0.1, 0.1, device="cpu", power="dense")
+    sparse = sc2pcr.generate(P, Q, 0.1, 0.1, device="cpu", power="sparse")
+    again = sc2pcr.generate(P, Q, 0.1, 0.1, device="cpu", power="sparse")
+    np.testing.assert_array_equal(again.T, sparse.T)
+    same = sparse.seeds == dense.seeds
+    assert same.mean() > 0.95
+    np.testing.assert_allclose(sparse.T[same], dense.T[same], atol=1e-4)
+    for c in (dense, sparse):
+        inliers = (np.linalg.norm(np.einsum("sij,nj->sni", c.R, P) + c.t[:, None] - Q, axis=2) < 0.05).sum(1)
+        best = int(np.argmax(inliers))
+        assert rre_deg(c.R[best], R) < 2.0 and np.linalg.norm(c.t[best] - t) < 0.05
+    assert sc2pcr.generate(P, Q, 0.1, 0.1, device="cpu").T.shape == dense.T.shape   # auto: dense below 4000
