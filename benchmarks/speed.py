@@ -4,7 +4,7 @@
                                          [--update-readme]
 
 1. The real 3DMatch pair (``../shared/data/real/3dmatch_demo.npz``): each stage of the default Deep-PE
-   pipeline and of CC, in one process after the warm-up (median of ``--repeats``), beside Open3D FPFH +
+   pipeline and of CC, in one process, ``--repeats`` interleaved rounds after a warm-up round, beside Open3D FPFH +
    RANSAC (the tutorial's settings, its FPFH timed with it) and KISS-Matcher from the raw clouds; and
    Deep-PE again with ``blas_threads: -1`` (numpy's BLAS pool left as it is: what ``auto`` saves).
 2. The first ``--pairs`` pairs of the generated ``indoor_lo`` test set: median total per pair of the
@@ -58,35 +58,55 @@ def _kiss(src, tgt, voxel):
 
 
 def real_pair(repeats: int) -> list:
+    """Every run of the table once per round, rounds interleaved, after one uncounted round: a VM whose
+    speed drifts by tens of per cent within a minute then slows every row alike, not the later ones.
+    """
     from deep_pe_ros.config import preset
     from deep_pe_ros.metrics import is_success
     from deep_pe_ros.pipeline import Pipeline
 
     z = np.load(REAL)
     src, tgt, T_gt = z["src"], z["tgt"], z["T"]
-    out = [f"Real 3DMatch pair ({len(src)} / {len(tgt)} points, voxel 5 cm), one process after warm-up, "
-           f"median of {repeats}, ms:", "",
-           "| run | " + " | ".join(STAGES) + " | correct |", "|---|" + "---|" * (len(STAGES) + 1)]
-    for ev, label, over in (("deep_pe", "deep_pe", {}), ("cc", "cc", {}),
-                            ("deep_pe", "deep_pe, numpy's BLAS threads as they are", {"blas_threads": -1})):
-        pl = Pipeline(preset("indoor", evaluator=ev, **over))
-        runs = []
-        for _ in range(repeats):
+    variants = (("deep_pe", "deep_pe", {}), ("cc", "cc", {}),
+                ("deep_pe", "deep_pe, numpy's BLAS threads as they are", {"blas_threads": -1}))
+    pipes = [Pipeline(preset("indoor", evaluator=ev, **over)) for ev, _, over in variants]
+    runs = [[] for _ in variants]
+    rs, ks, kiss_error = [], [], None
+    for rnd in range(repeats + 1):
+        x = _open3d_ransac(src, tgt, 0.05)
+        if rnd:
+            rs.append(x)
+        if kiss_error is None:
+            try:
+                k = _kiss(src, tgt, 0.05)
+                if rnd:
+                    ks.append(k)
+            except Exception as exc:  # noqa: BLE001 - a missing peer is reported, not fatal
+                kiss_error = exc
+        for pl, out_runs in zip(pipes, runs):      # the BLAS-as-is row last: its pool spins after it
             pl.forget_target()                     # one-shot pairs: nothing reused
-            runs.append(pl.register(src, tgt))
-        med = {k: float(np.median([r.timings_ms.get(k, 0.0) for r in runs])) for k in STAGES}
+            r = pl.register(src, tgt)
+            if rnd:
+                out_runs.append(r)
+        time.sleep(0.2)                            # and settles before the next round's peers
+    out = [f"Real 3DMatch pair ({len(src)} / {len(tgt)} points, voxel 5 cm), one process, {repeats} rounds "
+           "after a warm-up round (each round runs every row once), median, ms:", "",
+           "| run | " + " | ".join(STAGES) + " | correct |", "|---|" + "---|" * (len(STAGES) + 1)]
+    for (_, label, _), rr in zip(variants, runs):
+        med = {k: float(np.median([r.timings_ms.get(k, 0.0) for r in rr])) for k in STAGES}
         out.append(f"| pipeline, {label} | " + " | ".join(f"{med[k]:.0f}" for k in STAGES)
-                   + f" | {bool(is_success(runs[0].transform, T_gt))} |")
-    rs = [_open3d_ransac(src, tgt, 0.05) for _ in range(repeats)]
+                   + f" | {bool(is_success(rr[0].transform, T_gt))} |")
     f, r = float(np.median([x[1] for x in rs])), float(np.median([x[2] for x in rs]))
     out.append(f"| Open3D FPFH + RANSAC | {f:.0f} (its FPFH) | | {r:.0f} (RANSAC) | | | {f + r:.0f} | "
                f"{bool(is_success(rs[0][0], T_gt))} |")
-    try:
-        ks = [_kiss(src, tgt, 0.05) for _ in range(repeats)]
+    if kiss_error is None:
         out.append(f"| KISS-Matcher | | | | | | {np.median([x[1] for x in ks]):.0f} | "
                    f"{bool(is_success(ks[0][0], T_gt))} |")
-    except Exception as exc:  # noqa: BLE001 - a missing peer is reported, not fatal
-        out.append(f"| KISS-Matcher | unavailable: {type(exc).__name__} | | | | | | |")
+    else:
+        out.append(f"| KISS-Matcher | unavailable: {type(kiss_error).__name__} | | | | | | |")
+    ratio = [a.timings_ms["total"] / (b[1] + b[2]) for a, b in zip(runs[0], rs)]
+    out += ["", f"Deep-PE pipeline / Open3D FPFH + RANSAC, per round: median {np.median(ratio):.2f} "
+                f"(range {min(ratio):.2f}–{max(ratio):.2f})."]
     return out
 
 
@@ -212,7 +232,7 @@ def _relative(text: str) -> str:
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--pairs", type=int, default=20, help="generated indoor_lo pairs (default %(default)d)")
-    ap.add_argument("--repeats", type=int, default=5)
+    ap.add_argument("--repeats", type=int, default=9)
     ap.add_argument("--node", action="store_true", help="also measure the node's latency (about a minute)")
     ap.add_argument("--write", type=Path, help="also write the report to this markdown file")
     ap.add_argument("--update-readme", action="store_true")
