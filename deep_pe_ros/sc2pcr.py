@@ -19,7 +19,9 @@ from .structures import Candidates
 
 
 def _pdist(X):
-    """N×N Euclidean distances of centred points (centring keeps float32 precision on LiDAR scales)."""
+    """N×N Euclidean distances of centred points (centring keeps float32 precision on LiDAR scales): the
+    full-matrix expression that :class:`Compatibility` computes a block of rows at a time.
+    """
     import torch
 
     X = X - X.mean(dim=0, keepdim=True)
