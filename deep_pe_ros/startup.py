@@ -9,7 +9,7 @@ figures. Plain standard library: importing it costs nothing.
 from __future__ import annotations
 
 import time
-from typing import List, Optional, Tuple
+from typing import Callable, List, Optional, Tuple
 
 
 def process_age_s() -> Optional[float]:
@@ -31,23 +31,31 @@ def process_age_s() -> Optional[float]:
 class Phases:
     """Consecutive named phases of a start-up, in seconds; the first row is the process's age."""
 
-    def __init__(self, first: Optional[str] = "python + CLI import"):
-        """``first``: name of the row for the process's age so far (None: no such row, e.g. in a test)."""
+    def __init__(self, first: Optional[str] = "python + CLI import", on_mark: Optional[Callable[[], None]] = None):
+        """``first``: name of the row for the process's age so far (None: no such row, e.g. in a test).
+        ``on_mark``: called after every mark and add (the node's checkpoint for a stop signal that arrived
+        while the phase ran).
+        """
         age = process_age_s() if first is not None else None
         self.rows: List[Tuple[str, float]] = [(first, age)] if age is not None else []
         self._t = time.perf_counter()
+        self._on_mark = on_mark
 
     def mark(self, name: str) -> float:
         """Close a phase that ran since the previous mark; returns its seconds."""
         now = time.perf_counter()
         dt, self._t = now - self._t, now
         self.rows.append((name, dt))
+        if self._on_mark is not None:
+            self._on_mark()
         return dt
 
     def add(self, name: str, seconds: float) -> None:
         """A phase timed elsewhere (e.g. a registration's own timings)."""
         self.rows.append((name, float(seconds)))
         self._t = time.perf_counter()
+        if self._on_mark is not None:
+            self._on_mark()
 
     def total(self) -> float:
         return sum(s for _, s in self.rows)

@@ -325,3 +325,44 @@ def test_signal_while_registering_exits_cleanly():
     with ThreadPoolExecutor(max_workers=3) as pool:
         outcomes = list(pool.map(_running_run, RUNNING_RUNS, domains))
     _check(outcomes)
+
+
+def test_a_start_up_signal_during_an_import_is_raised_after_it(tmp_path, monkeypatch):
+    """Raised inside an import, StopRequested could cross the C++ frame of an extension module that runs
+    the interrupted Python code (pybind11 then calls std::terminate: exit -6). So the handler only notes
+    it there, and the next start-up checkpoint raises it; outside an import it raises at once.
+    """
+    from deep_pe_ros.ros import node
+
+    (tmp_path / "frame_probe_module.py").write_text("import sys\n\nFRAME = sys._getframe()\n")
+    monkeypatch.syspath_prepend(str(tmp_path))
+    import frame_probe_module  # its module frame runs under importlib's frames
+
+    stopper = node.Stopper()
+    stopper.phase = "startup"
+    stopper._handle(signal.SIGTERM, frame_probe_module.FRAME)       # noted, not raised
+    assert stopper.requested and stopper.name == "SIGTERM"
+    with pytest.raises(node.StopRequested, match="SIGTERM"):
+        stopper.checkpoint()
+
+    outside = node.Stopper()
+    outside.phase = "startup"
+    outside.checkpoint()                                             # nothing to raise yet
+    with pytest.raises(node.StopRequested, match="SIGINT"):
+        outside._handle(signal.SIGINT, sys._getframe())
+
+    running = node.Stopper()
+    running.phase = "running"
+    running._handle(signal.SIGTERM, sys._getframe())                 # the spin loop sees it
+    running.checkpoint()
+    assert running.requested
+
+
+def test_start_up_phases_call_their_checkpoint():
+    from deep_pe_ros.startup import Phases
+
+    calls = []
+    phases = Phases(first=None, on_mark=lambda: calls.append(len(phases.rows)))
+    phases.mark("a")
+    phases.add("b", 0.5)
+    assert calls == [1, 2] and [n for n, _ in phases.rows] == ["a", "b"]

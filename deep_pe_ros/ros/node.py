@@ -66,7 +66,10 @@ class Stopper:
 
     - ``imports`` (before rclpy.init): nothing to clean up, the process exits 0 at once;
     - ``startup`` (rclpy initialised, the node being built: torch, Open3D, evaluator, warm-up): raises
-      StopRequested in the main thread; main() shuts rclpy down and exits 0;
+      StopRequested in the main thread; main() shuts rclpy down and exits 0. While a module is being
+      imported the handler only notes the signal and :meth:`checkpoint` raises it after the import
+      (at the next start-up phase): an extension module's import can run the interrupted Python frame
+      from C++, and an exception raised there crosses the C++ frame (pybind11: std::terminate, exit -6);
     - ``running``: only notes the signal; main()'s spin loop sees it within SPIN_S (the signal handler
       only runs between callbacks' Python bytecodes, it never interrupts a publish) and stops in order;
     - a second signal, in any phase, ends the process at once (exit 0).
@@ -102,8 +105,22 @@ class Stopper:
             self.signum = self.signum or signum
             exit_now(0)
         self.signum = signum
-        if self.phase == "startup":
+        if self.phase == "startup" and not _importing(_frame):
             raise StopRequested(signal.Signals(signum).name)
+
+    def checkpoint(self) -> None:
+        """At start-up, raise the StopRequested of a signal that arrived during an import."""
+        if self.phase == "startup" and self.signum is not None:
+            raise StopRequested(self.name)
+
+
+def _importing(frame) -> bool:
+    """Whether ``frame`` runs inside an import (importlib's frames are on its stack)."""
+    while frame is not None:
+        if frame.f_code.co_filename.startswith("<frozen importlib"):
+            return True
+        frame = frame.f_back
+    return False
 
 
 STOPPER = Stopper()
@@ -1015,7 +1032,7 @@ def main(args: Optional[List[str]] = None) -> int:
         print(f"{NODE_NAME}: unexpected argument(s) {' '.join(user)}\n\n{usage()}", file=sys.stderr)
         return 2
 
-    startup = Phases(first="python + rclpy imports")
+    startup = Phases(first="python + rclpy imports", on_mark=STOPPER.checkpoint)
     import rclpy
     from rclpy.executors import ExternalShutdownException, SingleThreadedExecutor
     from rclpy.signals import SignalHandlerOptions
@@ -1029,6 +1046,7 @@ def main(args: Optional[List[str]] = None) -> int:
         startup.mark("rclpy.init")
         try:
             node = RegisterNode(startup)
+            STOPPER.checkpoint()      # a signal deferred by the last import of the start-up
         except Exception as err:  # one readable line instead of a traceback
             if STOPPER.requested:    # the signal's StopRequested was swallowed and turned into this
                 raise StopRequested(STOPPER.name) from None
