@@ -162,6 +162,7 @@ def budgets(repeats: int) -> list:
     """
     from deep_pe_ros import sc2pcr
     from deep_pe_ros.config import preset
+    from deep_pe_ros.devices import resolve_device
     from deep_pe_ros.pipeline import prepare
 
     z = np.load(REAL)
@@ -183,7 +184,7 @@ def budgets(repeats: int) -> list:
             med[power] = float(np.median(ts))
         a, d = cands["auto"], cands["dense"]
         same = bool(np.array_equal(a.R, d.R) and np.array_equal(a.t, d.t))
-        path = sc2pcr.power_path(len(corr), "cpu")
+        path = sc2pcr.power_path(len(corr), resolve_device(cfg.device))
         out.append(f"| {len(corr)} | {len(a)} | {med['auto']:.0f} | {path} | {med['dense']:.0f} | {same} |")
     return out
 

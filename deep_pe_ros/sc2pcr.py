@@ -18,14 +18,24 @@ from .kernels import CountProduct
 from .structures import Candidates
 
 
+def _centred(X):
+    """Points minus their mean: centring keeps float32 distances precise on LiDAR scales."""
+    return X - X.mean(dim=0, keepdim=True)
+
+
 def _pdist(X):
-    """N×N Euclidean distances of centred points (centring keeps float32 precision on LiDAR scales): the
-    full-matrix expression that :class:`Compatibility` computes a block of rows at a time.
+    """N×N Euclidean distances of centred points: the full-matrix expression that :class:`Compatibility`
+    computes a block of rows at a time.
     """
     import torch
 
-    X = X - X.mean(dim=0, keepdim=True)
+    X = _centred(X)
     return torch.cdist(X, X)
+
+
+def _soft(c, d_thr: float):
+    """First-order soft compatibility max(0, 1 − c²/d_thr²), squared by a product rather than ``pow``."""
+    return (c * c).mul_(-1.0 / (d_thr * d_thr)).add_(1.0).clamp_(min=0.0)
 
 
 # SC2-PCR's first power iteration runs on a sparse (CSR) matrix on the CPU from this many correspondences:
@@ -61,8 +71,7 @@ class Compatibility:
         import torch
 
         N = len(P)
-        Pc = P - P.mean(dim=0, keepdim=True)
-        Qc = Q - Q.mean(dim=0, keepdim=True)
+        Pc, Qc = _centred(P), _centred(Q)
         self.d_thr = float(d_thr)
         self.C = torch.empty((N, N), dtype=P.dtype, device=P.device)
         self.near = torch.empty((N, N), dtype=torch.bool, device=P.device)
@@ -76,8 +85,7 @@ class Compatibility:
             torch.lt(c, 0.5 * d_thr, out=tight[i:i + block])
             if sparse:
                 flat = torch.nonzero((c < d_thr).view(-1)).squeeze(1)      # row-major: CSR order
-                v = c.view(-1)[flat]
-                vals.append((v * v).mul_(-1.0 / (d_thr * d_thr)).add_(1.0).clamp_(min=0.0))
+                vals.append(_soft(c.view(-1)[flat], d_thr))
                 cols.append(flat % N)
                 counts.append(torch.bincount(flat // N, minlength=len(c)))
         self.M = None
@@ -95,10 +103,7 @@ class Compatibility:
 
     def first_order(self):
         """The first-order soft compatibility (diagonal kept = 1): CSR rows, or the dense N×N matrix."""
-        if self.M is not None:
-            return self.M
-        C = self.C
-        return (C * C).mul_(-1.0 / (self.d_thr * self.d_thr)).add_(1.0).clamp_(min=0.0)
+        return self.M if self.M is not None else _soft(self.C, self.d_thr)
 
 
 def _power_iteration(M, n_pow: int):
@@ -139,10 +144,9 @@ def _seed_scores(comp: "Compatibility", n_pow: int, block: int = BLOCK_ROWS):
     """Seed scores x (leading eigenvector of the first-order soft compatibility, diagonal kept = 1) and,
     for NMS in source space, the largest x within ``nms_radius`` of each correspondence.
 
-    The dense matrix is the former expression, squared by a product rather than ``pow``; the sparse one
-    holds the same entries, and its products differ from the dense ones by float rounding only (the
-    order of the sums). NMS reads the boolean ``near`` a block at a time: where(near, x, 0) is the
-    x·[d < r] the dense code formed.
+    The dense matrix is ``_soft`` of C; the sparse one holds the same entries, and its products differ
+    from the dense ones by float rounding only (the order of the sums). NMS reads the boolean ``near`` a
+    block at a time: where(near, x, 0) is the x·[d < r] the dense code formed.
     """
     import torch
 
