@@ -293,7 +293,7 @@ class Config:
             raise ConfigError("candidate_sources: must be comma-separated source names, e.g. sc2pcr,kiss_matcher")
         try:
             names = sources.parse(self.candidate_sources)
-            sources.check(names)
+            sources.check(names, self)
         except (ValueError, sources.SourceUnavailable) as e:
             raise ConfigError(f"candidate_sources: {e}") from None
 

@@ -62,7 +62,7 @@ class Source:
     name: str
     generate: Callable[[PairInput], Candidates]
     kept: bool = True                           # its candidates join the shortlist whole (few poses)
-    check: Optional[Callable[[], None]] = None  # raises SourceUnavailable when its library cannot load
+    check: Optional[Callable[[ConfigLike], None]] = None  # raises SourceUnavailable if it cannot run (config)
 
     @property
     def timing_key(self) -> str:
@@ -116,10 +116,28 @@ def _kiss_import_error() -> str:
     return ""
 
 
-def _check_kiss() -> None:
+@lru_cache(maxsize=16)
+def _kiss_voxel_error(voxel: float) -> str:
+    """KISS-Matcher's own objection to ``voxel`` ("" if none): it refuses small voxels (below ~1 cm, so
+    every 2 mm object scan) when its config is built, which would otherwise fail every pair.
+    """
+    import kiss_matcher
+
+    try:
+        kiss_matcher.KISSMatcherConfig(voxel_size=float(voxel))
+    except Exception as exc:   # RuntimeError from its C++ check
+        return str(exc).splitlines()[0] if str(exc) else type(exc).__name__
+    return ""
+
+
+def _check_kiss(config: ConfigLike) -> None:
     why = _kiss_import_error()
     if why:
         raise SourceUnavailable(f"kiss_matcher unavailable ({why}; pip install kiss-matcher)")
+    voxel = getattr(config, "voxel_size", None)
+    if voxel is not None and (why := _kiss_voxel_error(float(voxel))):
+        raise SourceUnavailable(f"kiss_matcher refuses voxel_size {float(voxel):g} m ({why.rstrip('.')}); "
+                                "leave it out for small objects")
 
 
 def kiss_matcher_pose(src_pts: np.ndarray, tgt_pts: np.ndarray, voxel: float) -> Tuple[np.ndarray, bool]:
@@ -200,11 +218,13 @@ def parse(text: str) -> Tuple[str, ...]:
     return names
 
 
-def check(names) -> None:
-    """Raise SourceUnavailable when a named source's library cannot be imported."""
+def check(names, config: ConfigLike = None) -> None:
+    """Raise SourceUnavailable when a named source cannot run: its library does not import, or it refuses
+    ``config`` (KISS-Matcher and a voxel below its minimum).
+    """
     for n in names:
         if SOURCES[n].check is not None:
-            SOURCES[n].check()
+            SOURCES[n].check(config)
 
 
 # ------------------------------------------------------------------------------------------ the pipeline

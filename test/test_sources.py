@@ -73,6 +73,17 @@ def test_kiss_matcher_that_does_not_import_is_refused_at_validate(monkeypatch):
         sources._kiss_import_error.cache_clear()
 
 
+def test_kiss_matcher_is_refused_at_validate_for_a_voxel_it_cannot_take():
+    # KISS-Matcher raises "Too small voxel size" for a 2 mm voxel when its config is built: refused once,
+    # with its reason, instead of a warning and no candidate on every object pair.
+    with pytest.raises(ConfigError, match=r"^candidate_sources: kiss_matcher refuses voxel_size 0.002 m \(Too small"):
+        preset("object", candidate_sources="sc2pcr,kiss_matcher")
+    with pytest.raises(ConfigError, match="refuses voxel_size"):
+        preset("outdoor", candidate_sources="sc2pcr,kiss_matcher").replace(voxel_size=0.002)
+    assert preset("indoor", candidate_sources="sc2pcr,kiss_matcher").sources == ("sc2pcr", "kiss_matcher")
+    assert preset("object", candidate_sources="sc2pcr,ransac").sources == ("sc2pcr", "ransac")
+
+
 def test_every_preset_defaults_to_what_was_measured():
     """benchmarks/sources: no extra source paid on the real pairs (docs/design.md), so every preset keeps
     SC2-PCR alone; a preset switch resets the parameter.
