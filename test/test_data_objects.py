@@ -266,3 +266,22 @@ def test_directed_overlap_bins_by_the_sources_share(tmp_path):
     with pytest.raises(ValueError, match="overlap: one of"):
         generate("object", "val", 1, 0, tmp_path / "x", bin="lo", progress=False,
                  params=ObjectParams(overlap="both"))
+
+
+def test_cli_plate_probability(tmp_path):
+    """--plate 0 gives objects without the flat base plate (recorded in the manifest, per pair and in the
+    params); a value outside [0, 1] or another kind is a one-line error.
+    """
+    parser = argparse.ArgumentParser(prog="deep-pe")
+    add_cli(parser.add_subparsers(dest="command"))
+    base = ["data", "generate", "--split", "val", "--pairs", "4", "--bin", "hi", "--quiet"]
+    for plate, want in (("0", False), ("1", True)):
+        out = tmp_path / f"p{plate}"
+        assert run_cli(parser.parse_args(base + ["--kind", "object", "--plate", plate, "--out", str(out)])) == 0
+        man = json.loads((out / "manifest.json").read_text())
+        assert man["params"]["plate"] == float(plate)
+        assert [e["plate"] for e in man["pairs"]] == [want] * 4
+    with pytest.raises(ValueError, match=r"^plate: a probability in \[0, 1\], not 1.5$"):
+        run_cli(parser.parse_args(base + ["--kind", "object", "--plate", "1.5", "--out", str(tmp_path / "x")]))
+    with pytest.raises(ValueError, match="plate: only for --kind object"):
+        run_cli(parser.parse_args(base + ["--kind", "indoor", "--plate", "0", "--out", str(tmp_path / "i")]))

@@ -194,6 +194,9 @@ def add_cli(subparsers) -> None:
     g.add_argument("--overlap", choices=OVERLAP_RULES, default=None,
                    help="object pairs: the overlap that bins a pair, max of both directions (default) or directed "
                    "(src -> tgt, the share of the source the target also saw: the rule of the real dev set)")
+    g.add_argument("--plate", type=float, default=None, metavar="P",
+                   help="object pairs: probability that an object stands on a flat base plate (default 0.3); 0 "
+                   "gives scans like the real dev set's, whose plate-free statues match far more features")
     g.add_argument("--distance", metavar="MIN,MAX", default=None,
                    help="--bin revisit: the sensors' distance range in metres (default 5,30)")
     g.add_argument("--quiet", action="store_true", help="no progress bar")
@@ -205,10 +208,13 @@ def run_cli(args) -> int:
     if getattr(args, "data_command", None) != "generate":
         raise ValueError("data: use `deep-pe data generate ...`")
     params = None
-    knobs = {k: v for k, v in (("relief", args.relief), ("overlap", args.overlap)) if v is not None}
+    knobs = {k: v for k, v in (("relief", args.relief), ("overlap", args.overlap),
+                               ("plate", getattr(args, "plate", None))) if v is not None}
     if knobs:
         if args.kind != "object":
             raise ValueError(f"{', '.join(knobs)}: only for --kind object")
+        if "plate" in knobs and not 0.0 <= knobs["plate"] <= 1.0:
+            raise ValueError(f"plate: a probability in [0, 1], not {knobs['plate']:g}")
         params = ObjectParams(**knobs)
     if getattr(args, "distance", None) is not None:
         if args.kind != "outdoor" or args.bin != "revisit":
