@@ -115,10 +115,17 @@ if want loop_closure; then
 fi
 
 # --- sources: candidates from SC2-PCR, KISS-Matcher, Open3D RANSAC and SC2-PCR on a second FPFH radius, per source
-#     and their union, Deep-PE choosing (generated outdoor, the 8 dev LiDAR pairs, outdoor_revisit when it exists) --
+#     and their union, Deep-PE choosing (generated outdoor, the 8 dev LiDAR pairs, outdoor_revisit, and the loop-closure
+#     bags' street candidates when the bags exist) --
 if want sources; then
+  LOOP_BAGS=${LOOP_BAGS:-/tmp/loop_bags}     # the loop-closure report's bags (benchmarks/loop_closure/run.sh)
+  if [ ! -e datasets/loop_streets/loop_true/manifest.json ] && [ -e "$LOOP_BAGS/street_far_s2" ]; then
+    .venv/bin/python benchmarks/sources/loop_pairs.py "$LOOP_BAGS/street_s0" "$LOOP_BAGS/street_s1" \
+        "$LOOP_BAGS/street_far_s2" --out datasets/loop_streets
+  fi
   .venv/bin/python benchmarks/sources/measure.py --data datasets/test/outdoor ../shared/data/real/dev \
-      datasets/test/outdoor_revisit --kinds outdoor --out benchmarks/sources
+      datasets/test/outdoor_revisit datasets/loop_streets/loop_true datasets/loop_streets/loop_aliased \
+      --kinds outdoor --out benchmarks/sources
 fi
 
 # --- features: FPFH against the learned descriptor (deep_pe_ros/weights/descriptor.pt) on the

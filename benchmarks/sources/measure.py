@@ -1,7 +1,11 @@
 """Candidates from more than one source: per source and for their union, on the same pairs.
 
     .venv/bin/python benchmarks/sources/measure.py --data datasets/test/outdoor ../shared/data/real/dev \
-        datasets/test/outdoor_revisit --kinds outdoor --out benchmarks/sources
+        datasets/test/outdoor_revisit datasets/loop_streets/loop_true datasets/loop_streets/loop_aliased \
+        --kinds outdoor --out benchmarks/sources
+
+(``datasets/loop_streets``: the loop-closure report's street candidates as pairs, by ``loop_pairs.py``;
+``loop_*`` sets get no per-pair table.)
 
 Per pair, features, correspondences and every source's candidates are computed once
 (``candidate_sources`` = all of ``deep_pe_ros.sources.SOURCES``); each variant (SC2-PCR alone, SC2-PCR
@@ -154,11 +158,15 @@ def render(records: List[dict], missing: List[str], machine: str) -> str:
 
     sets = list(dict.fromkeys(r["set"] for r in records))
     lines = ["# Candidate sources: per source and their union", "",
-             "Regenerate: `.venv/bin/python benchmarks/sources/measure.py --data datasets/test/outdoor "
-             "../shared/data/real/dev datasets/test/outdoor_revisit --kinds outdoor --out benchmarks/sources` "
-             "(`bash benchmarks/run.sh sources`; the script's docstring defines every column). "
-             f"Machine: {machine}; **shared with other jobs while it ran**, so times compare within this run "
-             "only.", ""]
+             "Regenerate: `bash benchmarks/run.sh sources`, which writes the loop-closure bags' street candidates "
+             "as pairs (`benchmarks/sources/loop_pairs.py ... --out datasets/loop_streets`, when the bags of "
+             "`benchmarks/loop_closure/run.sh` exist) and then runs `.venv/bin/python benchmarks/sources/measure.py "
+             "--data datasets/test/outdoor ../shared/data/real/dev datasets/test/outdoor_revisit "
+             "datasets/loop_streets/loop_true datasets/loop_streets/loop_aliased --kinds outdoor --out "
+             "benchmarks/sources` (the script's docstring defines every column). `loop_true` = the 133 true loop "
+             "candidates of street_s0, street_s1 and street_far_s2 (revisits 10–25 m away at the opposite heading), "
+             "`loop_aliased` = their 52 look-alike candidates, where no candidate is correct and the answer should "
+             f"be flagged. Machine: {machine}; times compare within this run only.", ""]
     lines += ["What was made the default, and why: "
               "[docs/design.md](../../docs/design.md#candidates-from-more-than-one-source).", ""]
     if missing:
@@ -223,7 +231,7 @@ def render(records: List[dict], missing: List[str], machine: str) -> str:
     errs = [(r["set"], r["pair"], e) for r in records for e in r.get("source_errors", {}).items()]
     if errs:
         lines += ["Source errors: " + "; ".join(f"{s}/{p} {n}: {e}" for s, p, (n, e) in errs), ""]
-    per_pair = [r for r in records if r["set"] != "outdoor"]
+    per_pair = [r for r in records if r["set"] != "outdoor" and not r["set"].startswith("loop_")]
     if per_pair:
         lines += ["## Per pair (real and revisit sets)", "",
                   _table(["set", "pair", "overlap", *[f"oracle {n}" for n in sources.SOURCES], "sc2pcr alone",
