@@ -549,6 +549,39 @@ def test_experiment_on_a_short_street_loop_interrupt_and_resume(street, tmp_path
     assert len(verified) == 4
 
 
+@pytest.mark.slow
+def test_loop_candidates_as_pair_files_for_the_sources_report(street, tmp_path):
+    """benchmarks/sources/loop_pairs.py: every candidate of a loop bag becomes a pair in its label's folder,
+    traceable to its candidate index, with the ground-truth pose under which a true pair overlaps (the
+    experiment's own overlap, measured again on the written files) and the bag's sensor.
+    """
+    from deep_pe_ros.tools.data import load_pair
+    from deep_pe_ros.tools.data.pairs import overlap_ratio
+    from deep_pe_ros.visibility import sensor_from_dict
+
+    _, info = street
+    script = Path(__file__).resolve().parents[1] / "benchmarks" / "sources" / "loop_pairs.py"
+    r = subprocess.run([sys.executable, str(script), str(info["mcap"]["bag"]), "--out", str(tmp_path / "lp")],
+                       capture_output=True, text=True, timeout=600)
+    assert r.returncode == 0, r.stderr
+    folders = sorted(p.name for p in (tmp_path / "lp").iterdir())
+    assert "loop_true" in folders and set(folders) <= {"loop_true", "loop_other", "loop_aliased"}
+    seen = []
+    for folder in folders:
+        man = json.loads((tmp_path / "lp" / folder / "manifest.json").read_text())
+        assert man["num_pairs"] == len(man["pairs"]) > 0 and man["label"] == folder[len("loop_"):]
+        for e in man["pairs"]:
+            p = load_pair(tmp_path / "lp" / folder / e["file"])
+            assert p["kind"] == "outdoor" and p["voxel"] == 0.3 and sensor_from_dict(p["sensor"]) is not None
+            ov = overlap_ratio(p["src"], p["tgt"], p["T"], p["voxel"])
+            assert abs(ov - e["overlap"]) < 1e-3, (e, ov)
+            assert (ov >= ex.TRUE_OVERLAP) == (e["label"] == "true") or e["label"] == "aliased"
+            assert (e["origin"] == "alias") == (e["label"] == "aliased")
+            seen.append(e["candidate"])
+    assert sorted(seen) == list(range(len(seen)))          # each candidate once, in the experiment's order
+    assert f"{len(seen)} candidates" in r.stdout
+
+
 # ----------------------------------------------------------------------------------------- online == offline
 @pytest.mark.ros
 @pytest.mark.slow
