@@ -5,8 +5,8 @@ on the keyframe pairs a SLAM back end would ask about.
         /tmp/loop_bags/street_far_s2 --out datasets/loop_streets
 
 (``bash benchmarks/run.sh sources`` does it on the bags ``benchmarks/loop_closure/run.sh`` makes.) Each bag
-goes through the loop-closure experiment's own steps (``deep_pe_ros.tools.loop_closure.experiment``): KISS-ICP
-odometry, keyframe submaps, radius / ring and look-alike candidates, ground-truth labels. Every candidate
+goes through the loop-closure experiment's own steps (``experiment.loop_candidates``: KISS-ICP odometry,
+keyframe submaps, radius / ring and look-alike candidates, ground-truth labels). Every candidate
 becomes one pair: the source and target keyframe clouds, the ground-truth relative pose, the candidate's
 overlap, the kind's preset voxel and the bag's sensor. The pairs go to one folder per label,
 ``OUT/loop_true``, ``OUT/loop_other`` and ``OUT/loop_aliased`` (measure.py names a set by its folder), each
@@ -24,21 +24,13 @@ from pathlib import Path
 
 def export(bags, out: Path) -> list:
     """Write the pairs of ``bags`` under ``out``; returns the manifest entries."""
-    from deep_pe_ros.config import preset
     from deep_pe_ros.tools.data.store import save_pair
-    from deep_pe_ros.tools.loop_closure import experiment as E
+    from deep_pe_ros.tools.loop_closure.experiment import loop_candidates
 
     entries = []
     for bag in map(Path, bags):
-        seq = E.read_sequence(bag, progress=False)
-        kind = seq.world.get("kind") or "outdoor"
-        s = E.Settings.for_kind(kind)
-        s.keyframe_every = int(seq.world.get("keyframe_every", s.keyframe_every))
-        s.submap = int(seq.world.get("submap", s.submap))
-        cfg = preset(kind, **seq.world.get("sensor", {}))
-        kfs = E.make_keyframes(seq, E.kiss_odometry(seq.clouds, s, False), s)
-        cands = E.propose(kfs, seq.world, s, 0)
-        E.label_candidates(cands, kfs, cfg.voxel_size)
+        lc = loop_candidates(bag, progress=False)
+        kind, cfg, kfs, cands = lc.kind, lc.config, lc.keyframes, lc.candidates
         sensor = cfg.sensor_override() or {}
         for i, c in enumerate(cands):
             name = f"{bag.name}_{i:03d}.npz"

@@ -163,9 +163,9 @@ def render(records: List[dict], missing: List[str], machine: str) -> str:
              "`benchmarks/loop_closure/run.sh` exist) and then runs `.venv/bin/python benchmarks/sources/measure.py "
              "--data datasets/test/outdoor ../shared/data/real/dev datasets/test/outdoor_revisit "
              "datasets/loop_streets/loop_true datasets/loop_streets/loop_aliased --kinds outdoor --out "
-             "benchmarks/sources` (the script's docstring defines every column). `loop_true` = the 133 true loop "
+             "benchmarks/sources` (the script's docstring defines every column). `loop_true` = the true loop "
              "candidates of street_s0, street_s1 and street_far_s2 (revisits 10–25 m away at the opposite heading), "
-             "`loop_aliased` = their 52 look-alike candidates, where no candidate is correct and the answer should "
+             "`loop_aliased` = their look-alike candidates, where no candidate is correct and the answer should "
              f"be flagged. Machine: {machine}; times compare within this run only.", ""]
     lines += ["What was made the default, and why: "
               "[docs/design.md](../../docs/design.md#candidates-from-more-than-one-source).", ""]

@@ -213,8 +213,6 @@ def run_cli(args) -> int:
     if knobs:
         if args.kind != "object":
             raise ValueError(f"{', '.join(knobs)}: only for --kind object")
-        if "plate" in knobs and not 0.0 <= knobs["plate"] <= 1.0:
-            raise ValueError(f"plate: a probability in [0, 1], not {knobs['plate']:g}")
         params = ObjectParams(**knobs)
     if getattr(args, "distance", None) is not None:
         if args.kind != "outdoor" or args.bin != "revisit":

@@ -436,6 +436,8 @@ class ObjectParams:
         # checked here, before any scene is scanned, not once per scene deep in the pair loop
         if self.overlap not in OVERLAP_RULES:
             raise ValueError(f"overlap: one of {OVERLAP_RULES}, not {self.overlap!r}")
+        if not 0.0 <= float(self.plate) <= 1.0:
+            raise ValueError(f"plate: a probability in [0, 1], not {float(self.plate):g}")
 
     def to_dict(self) -> dict:
         d = {k: getattr(self, k) for k in self.__dataclass_fields__ if k != "scanner"}

@@ -742,6 +742,45 @@ class _Interrupt:
             signal.signal(signal.SIGINT, self._old)
 
 
+@dataclass
+class LoopCandidates:
+    """A bag taken as far as its labelled loop candidates: what every verification of them starts from."""
+
+    seq: Sequence_
+    kind: str
+    settings: Settings
+    config: object                       # the registration Config (deep_pe_ros.config)
+    keyframes: List[Keyframe]
+    candidates: List[Candidate]
+    odometry_seconds: float
+
+
+def loop_candidates(bag: PathLike, topic: str = "/points", gt_topic: str = "/gt_pose",
+                    settings: Optional[Settings] = None, config=None, kind: Optional[str] = None,
+                    progress: Optional[bool] = None, seed: int = 0) -> LoopCandidates:
+    """Read ``bag``, run KISS-ICP odometry, build the keyframe submaps, propose the loop candidates and label
+    them against the ground truth (``settings`` / ``config``: the kind's defaults and the bag's sensor when
+    left out). Deterministic: the same bag gives the same candidates (``reusable_rows`` relies on it).
+    """
+    from ...config import preset
+
+    seq = read_sequence(bag, topic, gt_topic, progress=progress)
+    kind = kind or seq.world.get("kind") or "outdoor"
+    s = settings or Settings.for_kind(kind)
+    s.kind = kind
+    if seq.world:
+        s.keyframe_every = int(seq.world.get("keyframe_every", s.keyframe_every))
+        s.submap = int(seq.world.get("submap", s.submap))
+    cfg = config if config is not None else preset(kind, **seq.world.get("sensor", {}))
+    t0 = time.perf_counter()
+    odom = kiss_odometry(seq.clouds, s, progress)
+    t_odom = time.perf_counter() - t0
+    kfs = make_keyframes(seq, odom, s)
+    cands = propose(kfs, seq.world, s, seed)
+    label_candidates(cands, kfs, cfg.voxel_size)
+    return LoopCandidates(seq, kind, s, cfg, kfs, cands, t_odom)
+
+
 def run_sequence(bag: PathLike, out: PathLike, topic: str = "/points", gt_topic: str = "/gt_pose",
                  settings: Optional[Settings] = None, config=None, kind: Optional[str] = None,
                  progress: Optional[bool] = None, plots: bool = True, limit: Optional[int] = None,
@@ -756,26 +795,14 @@ def run_sequence(bag: PathLike, out: PathLike, topic: str = "/points", gt_topic:
     """
     from tqdm import tqdm
 
-    from ...config import preset
     from ...pipeline import Pipeline
     from ..parallel import Engine, TaskError
 
     out = Path(out)
-    seq = read_sequence(bag, topic, gt_topic, progress=progress)
-    kind = kind or seq.world.get("kind") or "outdoor"
-    s = settings or Settings.for_kind(kind)
-    s.kind = kind
-    if seq.world:
-        s.keyframe_every = int(seq.world.get("keyframe_every", s.keyframe_every))
-        s.submap = int(seq.world.get("submap", s.submap))
-    cfg = config if config is not None else preset(kind, **seq.world.get("sensor", {}))
+    lc = loop_candidates(bag, topic, gt_topic, settings, config, kind, progress, seed)
+    seq, kind, s, cfg, kfs, cands, t_odom = lc.seq, lc.kind, lc.settings, lc.config, lc.keyframes, lc.candidates, \
+        lc.odometry_seconds
     out.mkdir(parents=True, exist_ok=True)
-    t0 = time.perf_counter()
-    odom = kiss_odometry(seq.clouds, s, progress)
-    t_odom = time.perf_counter() - t0
-    kfs = make_keyframes(seq, odom, s)
-    cands = propose(kfs, seq.world, s, seed)
-    label_candidates(cands, kfs, cfg.voxel_size)
     if limit is not None:
         cands = cands[:limit]
     checks: List[Check] = []
