@@ -2,7 +2,7 @@
 # The commands that regenerate the committed reports under benchmarks/ (index: benchmarks/README.md).
 # Run from the repo root after `make setup`:
 #   bash benchmarks/run.sh [data] [main] [outdoor_revisit] [trust_generated] [real_dev] [ablation] [visibility] [ray]
-#                          [loop_closure] [sources]
+#                          [loop_closure] [sources] [features] [shortlist]
 # (no argument: all of them, in this order). The generated test sets (`data`) are made when missing.
 # `ablation` and `visibility` read comparison models from runs/: `bash training/run.sh comparisons` trains them.
 # `real_dev` reads the real pairs of ../shared/data/real/dev (outside the repo).
@@ -21,12 +21,13 @@ gen() {  # OUT ARGS...: generate unless OUT already holds a set
   local out=$1; shift
   [ -e "$out/manifest.json" ] || $D data generate --quiet "$@" --out "$out"
 }
-if want data || want main || want trust_generated || want ablation || want visibility || want ray || want sources; then
+if want data || want main || want trust_generated || want ablation || want visibility || want ray || want sources \
+    || want features; then
   gen datasets/test/indoor_hi --kind indoor --split test --pairs 100 --seed 0 --bin hi
   gen datasets/test/indoor_lo --kind indoor --split test --pairs 100 --seed 10000 --bin lo
   gen datasets/test/outdoor --kind outdoor --split test --pairs 50 --seed 0
 fi
-if want data || want outdoor_revisit; then  # LiDAR revisits 5-30 m apart, any relative heading (scenes 2 050 000 +)
+if want data || want outdoor_revisit || want sources || want features; then  # LiDAR revisits 5-30 m apart, any relative heading (scenes 2 050 000 +)
   gen datasets/test/outdoor_revisit --kind outdoor --split test --pairs 60 --seed 50000 --bin revisit
 fi
 
@@ -97,11 +98,11 @@ if want visibility; then
       --out benchmarks/visibility
   R=benchmarks/visibility/replication
   vis_bench runs/bench_vis_s1 --extra-weights deep_pe_visibility_ft4_s1=runs/ft_vis_4ep_s1.pt
-  cp runs/bench_vis_s1/report.md $R/seed1_visibility.md
+  grep -v '^!\[' runs/bench_vis_s1/report.md > $R/seed1_visibility.md      # the plots stay in runs/
   vis_bench runs/bench_plain_s1 --extra-weights deep_pe_plain_ft4_s1=runs/ft_plain_4ep_s1.pt
-  cp runs/bench_plain_s1/report.md $R/seed1_plain.md
+  grep -v '^!\[' runs/bench_plain_s1/report.md > $R/seed1_plain.md
   vis_bench runs/bench_vis_nosensor --extra-weights deep_pe_visibility_ft4_no_sensor=runs/ft_vis_4ep.pt --no-sensor
-  cp runs/bench_vis_nosensor/report.md $R/visibility_model_without_sensor.md
+  grep -v '^!\[' runs/bench_vis_nosensor/report.md > $R/visibility_model_without_sensor.md
 fi
 
 # --- ray: the main benchmark on 48 pairs, --workers 2 against serial (benchmarks/ray/README.md) -----------------
@@ -138,7 +139,6 @@ feat_bench() {  # NAME FEATURES DATA...: one bench run, its report copied to ben
   grep -v '^!\[' runs/features/$name/report.md > benchmarks/features/$name.md
 }
 if want features; then
-  gen datasets/test/outdoor_revisit --kind outdoor --split test --pairs 60 --seed 50000 --bin revisit
   for f in fpfh learned; do
     feat_bench "dev_$f" "$f" ../shared/data/real/dev
     feat_bench "lidar_$f" "$f" datasets/test/outdoor datasets/test/outdoor_revisit     # dev LiDAR: in the dev_* runs

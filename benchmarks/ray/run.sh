@@ -10,8 +10,8 @@ set -euo pipefail
 cd "$(dirname "$0")/../.."
 D=.venv/bin/deep-pe
 DATA="datasets/test/indoor_hi datasets/test/indoor_lo datasets/test/outdoor"
-# FPFH on every set: the committed runs predate the outdoor preset's learned descriptor (2026-12-22), and
-# what they compare (workers 2 against serial) does not depend on the descriptor
+# FPFH on every set: run 2 predates the outdoor preset's learned descriptor (2026-12-22), run 1 keeps FPFH so
+# that the two runs compare, and what they compare (workers 2 against serial) does not depend on the descriptor
 F="--features fpfh"
 OUT=${OUT:-runs/ray_bench}     # run 1: runs/ray_bench, run 2: OUT=runs/ray_bench_quiet
 mkdir -p "$OUT"
@@ -33,6 +33,7 @@ done
 if [ -n "${COPY_TO:-}" ]; then
   for d in serial ray2 serial_1thread; do
     mkdir -p "$COPY_TO/$d"
-    cp "$OUT/$d/report.md" "$OUT/$d/records.jsonl" "$COPY_TO/$d/"
+    grep -v '^!\[' "$OUT/$d/report.md" > "$COPY_TO/$d/report.md"    # the plots stay in $OUT
+    cp "$OUT/$d/records.jsonl" "$COPY_TO/$d/"
   done
 fi

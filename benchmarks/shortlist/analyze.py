@@ -12,8 +12,8 @@ and how often the raw network's favourite in the shortlist is correct. Rules:
 * ``flat@δ``: δ grows with the flatness of the counts: every candidate whose CC is at least ``--flat``
   of the ⌈δ·|H|⌉-th one's joins.
 
-    .venv/bin/python benchmarks/shortlist/analyze.py runs/cues/val_indoor_lo runs/cues/real_dev \
-        --out benchmarks/shortlist/report.md
+    .venv/bin/python benchmarks/shortlist/analyze.py runs/cues_fpfh/val_indoor_lo runs/cues_fpfh/real_dev \
+        --out benchmarks/shortlist/fpfh.md
 """
 
 from __future__ import annotations
