@@ -1,7 +1,7 @@
 """The trust head: which candidate to choose, and how far to trust it, from Deep-PE plus consensus cues.
 
-Deep-PE's sigmoid ranks candidates but is not a probability off its training domain (design note
-§13.1: wrong poses at 0.63–0.99 on real scans). Two small logistic models sit on top of it, both fitted
+Deep-PE's sigmoid ranks candidates but is not a probability off its training domain (measured
+on real scans: wrong poses got 0.63–0.99). Two small logistic models sit on top of it, both fitted
 on *generated* data only (``training/fit.py``) and shipped beside the weights they were fitted
 for (``deep_pe_<preset>.trust.json``):
 
@@ -9,17 +9,17 @@ for (``deep_pe_<preset>.trust.json``):
   fitted listwise on generated training pairs (softmax over each pair's shortlist, the correct
   candidates as targets). *Support* is the number of shortlisted candidates within ``support_deg`` and
   ``support_voxels`` of candidate i: correct poses are reached by many SC2-PCR seeds, wrong ones by few
-  (§13.2).
+  (on real scans support alone separated them with AUC 0.90–1.00).
 * **calibration** — confidence_i = σ(v·[score_i, ambiguity_i, log support_i, inlier fraction_i,
   Deep-PE logit_i, best far confidence_i] + c), fitted (signs fixed by ``CALIBRATION_SIGNS``) as the
   probability that the chosen candidate is correct, over generated validation pairs including failure
   scenes and pairs with no overlap. *Ambiguity* is how far score_i stands above the best candidate that
   is *far* from i (not within the support radius); a confident far alternative means the scene is
-  ambiguous (§13.3).
+  ambiguous, i.e. the choice likely wrong.
 
 * **free-space stage** (optional, when a sensor model is known) — the chosen, refined pose's
   confidence = σ(a·logit(p) + b·violation % + c), a ≥ 0, b ≤ 0: the share of its points that the
-  target sensor would have seen in front of its surface (design note §12.7) is evidence no candidate
+  target sensor would have seen in front of its surface is evidence no candidate
   cue carries. Fitted on generated validation pairs with sensors (``training/fit_visibility.py``).
 
 The pipeline chooses the candidate with the highest calibrated confidence (on generated object val

@@ -1,7 +1,7 @@
 """Pose evaluators behind one interface: candidates + per-pair context → a score per candidate.
 
-CC, MAE and MSE come from one S×N residual matrix (design note §6.1–6.3); FS-TCD follows SC2-PCR++'s
-``select_best_trans`` (§6.4). Deep-PE registers itself here lazily so importing this module never needs
+CC, MAE and MSE come from one S×N residual matrix; FS-TCD follows ``select_best_trans`` in SC2-PCR++'s
+reference code. Deep-PE registers itself here lazily so importing this module never needs
 the network.
 """
 
@@ -73,7 +73,7 @@ class FSTCD(Evaluator):
     As in the reference, only the top ``fs_tcd_shortlist`` candidates by CC are scored, each after one
     IRLS step; the rest score −1 so the interface still returns one value per candidate. The refined
     poses come back in ``Scores.refined`` so the pipeline starts the final refinement from them.
-    Deviation (design note §9.8 leaves the choice open): the verification runs on the source keypoints
+    Deviation from the reference: the verification runs on the source keypoints
     of the capped correspondence set, not on every keypoint, which keeps it ~4× cheaper.
     """
 
@@ -118,8 +118,8 @@ class FSV(Evaluator):
     score = ln(max(CC, 1)) − ``fsv_weight`` · violation, i.e. CC · exp(−w·v): every 1 % of violation
     (at w = 100) costs a factor e of correspondence support. Violation is the share of (keypoint) source
     points that the pose puts more than ``visibility_margin`` in front of the target's observed range at
-    their pixel (averaged with the target-into-source share when both sensors are known; design note
-    §12.7). CC carries the "how much agrees" evidence, the violation vetoes the poses that nest one
+    their pixel (averaged with the target-into-source share when both sensors are known).
+    CC carries the "how much agrees" evidence, the violation vetoes the poses that nest one
     scan *through* the other. Rule, margin (2 voxels), window (2) and weight were chosen on the
     training/validation splits (docs/findings.md). Without a sensor model it refuses
     (``EvaluatorUnavailable``) rather than guess.

@@ -1,6 +1,6 @@
 """SC2-PCR candidate generation: one pose per seed from second-order spatial compatibility.
 
-Follows the reference code (ZhiChen902/SC2-PCR) as restated in ``design/algorithms.md`` §3–§5: seeds
+Follows the SC2-PCR paper (Chen et al., CVPR 2022) and its reference code (ZhiChen902/SC2-PCR): seeds
 are ranked by the leading eigenvector of the first-order soft compatibility, picked by NMS in source
 space, grown by second-order compatibility computed **only for the seed rows** (an S×N GEMM, never
 N×N×N), and solved with spectrally weighted Kabsch, all seeds in one batch.
@@ -242,7 +242,7 @@ def generate(P: np.ndarray, Q: np.ndarray, d_thr: float, nms_radius: float, seed
 def residuals_sq(R: np.ndarray, t: np.ndarray, P: np.ndarray, Q: np.ndarray) -> np.ndarray:
     """Squared residuals ‖R p + t − q‖² of every correspondence under every pose, S×N, by GEMMs.
 
-    Expands the square so no S×N×3 tensor is formed (design note §8.6); data are centred first so the
+    Expands the square into one S×9 and two S×3 GEMMs, so no S×N×3 tensor is formed; data are centred so the
     cancellation stays far below the thresholds.
     """
     P = np.asarray(P, dtype=np.float64)

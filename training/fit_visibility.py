@@ -2,7 +2,7 @@
 
 The trust head's confidence sees the candidates, not the sensor. When the sensor is known, the chosen
 pose's free-space violation (the share of its points that the target sensor would have seen in front of
-its surface, design note §12.7) is evidence the head never had. This fits the stage that adds it:
+its surface) is evidence the head never had. This fits the stage that adds it:
 
     confidence = σ(a · logit(head confidence) + b · violation % + c),   a ≥ 0, b ≤ 0
 

@@ -12,7 +12,7 @@ correspondences under the pose, p = sigmoid(logit), r = d / β):
 So wrong poses just beyond the boundary (hardest to tell apart from the right ones) count fully, far-off
 wrong poses count less *unless* the network is fooled by them (the focal-style term |y − p|^γ restores
 their weight): SC2-PCR's confident wrong candidates, 100–180° from the truth, are exactly the hard
-negatives the evaluator has to learn (design note §12.6), so they must not be discounted.
+negatives the evaluator has to learn, so they must not be discounted.
 β scales with the voxel (β = 4·voxel, 0.2 m at 5 cm); α and γ are unitless.
 """
 

@@ -13,7 +13,7 @@ A pose is correct when d(x) < β = 4·voxel (0.2 m at 5 cm).
 
 Per step: one pair, 10 correct + 10 incorrect poses. Correct ones are SC2-PCR's correct candidates (up to
 half) and perturbations of the truth; incorrect ones are SC2-PCR's wrong candidates (up to half: the hard
-negatives that fool CC, design note §12.6) and perturbations — tiny (0–5°), small (5–15°) and large
+negatives that fool CC) and perturbations — tiny (0–5°), small (5–15°) and large
 (15–60°) rotations about the overlap centroid plus Gaussian translations — labelled by d(x), so the
 small ones land on both sides of the boundary. Adam, lr 1e-3 with linear warm-up and cosine decay to
 1e-5 (training from scratch; the paper's 1e-6 is for fine-tuning), gradient clipping at 5.

@@ -238,10 +238,10 @@ def surface_bumps(rng: np.random.Generator, V: np.ndarray, F: np.ndarray, radius
 RELIEFS = ("bumps", "fine", "waves")
 # "fine": bumps of 1-4 mm radius, 0.3-0.8 radii high, one per π·(3 mm)², so that a 1 cm FPFH
 # neighbourhood holds several. Measured against "bumps" on the same 6 objects (directed overlap,
-# docs/findings.md): median inlier ratio above 30 % 9.2 vs 7.2 % (design note §12.1,
-# real object scans: 9.7 %), but a correct candidate in fewer of those pairs (83 vs 94 %) and at 10–30 %
-# about the same (0.32 vs 0.36 %; 28 vs 20 %). A network fine-tuned on it did not beat the shipped one on
-# the real dev set (benchmarks/real_dev/README.md), so "bumps" stays the default.
+# docs/findings.md): median inlier ratio above 30 % 9.2 vs 7.2 % (real object scans: 9.7 %), but a
+# correct candidate in fewer of those pairs (83 vs 94 %) and at 10–30 % about the same (0.32 vs 0.36 %;
+# 28 vs 20 %). A network fine-tuned on it did not beat the shipped one on the real dev set
+# (benchmarks/real_dev/README.md), so "bumps" stays the default.
 FINE_BUMPS = {"radius": (0.001, 0.004), "height": (0.3, 0.8), "spacing": 0.003}
 
 
