@@ -3,6 +3,9 @@ SHELL := /bin/bash
 VENV  ?= .venv
 PY    := $(VENV)/bin/python
 STAMP := $(VENV)/.setup-done
+TORCH_VERSION := $(shell sed -n 's/^torch==//p' requirements/runtime.txt)
+# PyTorch's index for torch when no CPU wheel is at hand (a CUDA one, e.g. .../whl/cu126, for a GPU build)
+TORCH_INDEX ?= https://download.pytorch.org/whl/cpu
 
 .PHONY: setup demo test test-fast lint bench clean
 
@@ -17,6 +20,11 @@ $(STAMP): requirements.txt $(wildcard requirements/*.txt) setup.py
 	fi
 	@test -x $(PY) || python3 -m venv $(VENV)
 	$(PY) -m pip install -q --upgrade pip
+	@# torch first, as its CPU build: PyPI's Linux torch is the multi-GB CUDA one. A CPU wheel the configured
+	@# indexes or find-links already hold is taken as it is; else it comes from PyTorch's CPU index.
+	@$(PY) -c "import torch, sys; sys.exit(torch.__version__.split('+')[0] != '$(TORCH_VERSION)')" 2>/dev/null || \
+	  $(PY) -m pip install -q "torch==$(TORCH_VERSION)+cpu" 2>/dev/null || \
+	  $(PY) -m pip install -q "torch==$(TORCH_VERSION)" --index-url $(TORCH_INDEX) --extra-index-url https://pypi.org/simple
 	$(PY) -m pip install -q -r requirements.txt
 	$(PY) -m pip install -q --no-deps --no-build-isolation -e .
 	@touch $(STAMP)

@@ -47,7 +47,8 @@ setup(
     data_files=[
         ("share/ament_index/resource_index/packages", ["resource/" + package_name]),
         ("share/" + package_name, ["package.xml"]),
-        ("share/" + package_name + "/launch_configs", glob("launch_configs/*.py") + glob("launch_configs/*.yaml")),
+        ("share/" + package_name + "/launch_configs", glob("launch_configs/*.py") + glob("launch_configs/*.yaml")
+         + glob("launch_configs/*.rviz")),
         ("share/" + package_name + "/weights", glob("deep_pe_ros/weights/*")),
     ],
     python_requires=">=3.11",          # dev venv 3.11, ROS 2 Jazzy (Ubuntu 24.04) 3.12

@@ -165,3 +165,34 @@ class Result:
         if not len(hit) or self.confidences is None:
             return None
         return float(self.confidences[hit[0]])
+
+
+def published_confidence(res: Result) -> float:
+    """The confidence the node publishes, in [0, 1]: the evaluator's calibrated one when it has one
+    (Deep-PE); otherwise a proxy, the inlier fraction of the chosen, refined pose (the winner's
+    correspondence count over all correspondences when that is missing); 0 when no pose was chosen.
+    """
+    conf = getattr(res, "confidence", None)
+    if conf is not None and np.isfinite(conf):
+        return float(np.clip(conf, 0.0, 1.0))
+    best, n = int(getattr(res, "best", -1)), int(getattr(res, "num_correspondences", 0) or 0)
+    if best < 0 or n <= 0:
+        return 0.0
+    frac = getattr(res, "inlier_fraction", None)
+    if frac is None:
+        cc = getattr(res, "cc", None)
+        frac = float(cc[best]) / n if cc is not None and best < len(cc) else 0.0
+    return float(np.clip(frac, 0.0, 1.0)) if np.isfinite(frac) else 0.0
+
+
+def verdict(res: Result, lam: float) -> tuple:
+    """(confidence, failed, reason) as the node, replay and the CLI report a result at λ = ``lam``.
+
+    The pipeline's own ``failed`` holds its gates and, for an evaluator with a confidence, λ; for one
+    without (CC, MAE, ...) λ applies to the :func:`published_confidence` proxy here, so every front end
+    flags the same pairs with the same parameters.
+    """
+    conf = published_confidence(res)
+    failed = bool(res.failed) or conf < lam
+    reason = res.reason or (f"confidence {conf:.3f} below lambda {lam:.3f}" if failed else "")
+    return conf, failed, reason

@@ -1,7 +1,7 @@
 # register_node parameters for indoor RGB-D fragments (3DMatch-like rooms, 5 cm voxel).
 #   ros2 run deep_pe_ros register_node --ros-args --params-file indoor.yaml
 # Every key must be a parameter the node declares: it refuses to start on unknown keys (typos).
-register_node:
+/**:                           # any node name and namespace (renamed or namespaced instances too)
   ros__parameters:
     config: indoor            # preset: indoor | outdoor | object
     voxel_size: 0.05          # m

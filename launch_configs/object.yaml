@@ -3,7 +3,7 @@
 # (calibrated on generated object scans).
 #   ros2 run deep_pe_ros register_node --ros-args --params-file object.yaml
 # Every key must be a parameter the node declares: it refuses to start on unknown keys (typos).
-register_node:
+/**:                           # any node name and namespace (renamed or namespaced instances too)
   ros__parameters:
     config: object            # preset: indoor | outdoor | object
     voxel_size: 0.002         # m

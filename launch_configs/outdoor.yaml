@@ -2,7 +2,7 @@
 # every scan is registered against the newest (possibly latched) map on target_cloud.
 #   ros2 run deep_pe_ros register_node --ros-args --params-file outdoor.yaml
 # Every key must be a parameter the node declares: it refuses to start on unknown keys (typos).
-register_node:
+/**:                           # any node name and namespace (renamed or namespaced instances too)
   ros__parameters:
     config: outdoor           # preset: indoor | outdoor | object
     voxel_size: 0.3           # m

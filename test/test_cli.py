@@ -31,9 +31,11 @@ def files(tmp_path_factory, real_pair):
 
 @pytest.fixture(scope="module")
 def cc_run(files):
-    """The real pair with the cc evaluator and the preset's ICP: the baseline several tests compare with."""
+    """The real pair with the cc evaluator and the preset's ICP: the baseline several tests compare with.
+    λ = 0.065, as the docs tell CC users: λ applies to the inlier-fraction proxy, as in the node.
+    """
     return _run("register", files / "src.npy", files / "tgt.npz", "--evaluator", "cc", "--gt", files / "T.txt",
-                "--json")
+                "--json", "--lambda", "0.065")
 
 
 def test_register_json_real_pair(cc_run):
@@ -46,6 +48,27 @@ def test_register_json_real_pair(cc_run):
     assert out["evaluator"] == "cc" and out["confidence"] is None and out["failed"] is False
     assert out["rre_deg"] < 15 and out["rte_m"] < 0.3 and out["success"] is True
     assert "total" in out["timings_ms"] and out["num_candidates"] == out["num_correspondences"] // 5
+    assert 0.065 <= out["inlier_fraction"] < 0.5
+
+
+def test_lambda_flags_a_confidence_less_evaluator_as_the_node_does(files, cc_run):
+    """CC has no confidence: the node publishes the inlier fraction in its place and flags it below λ, and so
+    does the CLI (exit 3, the same reason), with the same transform as at a λ that passes.
+    """
+    from types import SimpleNamespace
+
+    from deep_pe_ros.structures import verdict
+
+    proc = _run("register", files / "src.npy", files / "tgt.npz", "--evaluator", "cc", "--json")   # λ = 0.5
+    assert proc.returncode == 3, proc.stderr
+    out, base = json.loads(proc.stdout), json.loads(cc_run.stdout)
+    assert out["failed"] is True and out["confidence"] is None
+    assert out["reason"] == f"confidence {out['inlier_fraction']:.3f} below lambda 0.500"
+    assert out["transform"] == base["transform"]
+    res = SimpleNamespace(confidence=None, failed=False, reason="", best=3, num_correspondences=2500,
+                          inlier_fraction=out["inlier_fraction"])
+    assert verdict(res, 0.5) == (out["inlier_fraction"], True, out["reason"])     # the node's rule
+    assert verdict(res, 0.065) == (out["inlier_fraction"], False, "")
 
 
 def test_register_trust_head_and_raw_network(files, tmp_path):
@@ -66,9 +89,11 @@ def test_register_trust_head_and_raw_network(files, tmp_path):
 
 
 def test_register_human_report_with_npy_gt(files):
-    proc = _run("register", files / "src.npy", files / "tgt.npz", "--evaluator", "mae", "--gt", files / "T.npy")
+    proc = _run("register", files / "src.npy", files / "tgt.npz", "--evaluator", "mae", "--gt", files / "T.npy",
+                "--lambda", "0.065")
     assert proc.returncode == 0, proc.stderr
     assert "RRE" in proc.stdout and "success True" in proc.stdout
+    assert "n/a (evaluator has none; inlier fraction" in proc.stdout and "failed         False" in proc.stdout
 
 
 @pytest.mark.parametrize("case", ["missing", "format", "empty", "bad_matrix", "not_rigid", "bad_value", "nan"])
@@ -276,7 +301,7 @@ def test_icp_off_output_and_aligned_round_trip(files, tmp_path_factory, cc_run):
     d = tmp_path_factory.mktemp("out")
     proc = _run("register", files / "src.npy", files / "tgt.npz", "--evaluator", "cc", "--icp-iters", "0",
                 "--gt", files / "T.txt", "--json", "--output", d / "T_est.txt", "--aligned", d / "aligned.ply",
-                "--verbose", "--count-gemm", "float32")
+                "--verbose", "--count-gemm", "float32", "--lambda", "0.065")
     assert proc.returncode == 0, proc.stderr
     assert "paths: count_gemm=float32 (forced)" in proc.stderr      # --verbose names the compute path
     out, base = json.loads(proc.stdout), json.loads(cc_run.stdout)

@@ -49,7 +49,7 @@ def _env(prefix: Path):
 def test_installed_layout(install):
     assert (install / "share" / "ament_index" / "resource_index" / "packages" / "deep_pe_ros").exists()
     assert (install / "share" / "deep_pe_ros" / "package.xml").exists()
-    for name in ("indoor.yaml", "outdoor.yaml", "object.yaml", "register.launch.py"):
+    for name in ("indoor.yaml", "outdoor.yaml", "object.yaml", "register.launch.py", "deep_pe.rviz"):
         assert (install / "share" / "deep_pe_ros" / "launch_configs" / name).exists(), name
     # The shipped Deep-PE weights travel with the package: nothing is downloaded at run time.
     site = next(install.glob("lib/python3*/site-packages"))

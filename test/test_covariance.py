@@ -236,7 +236,7 @@ def test_pipeline_result_and_cli_json_carry_the_covariance():
     assert res.best >= 0
     _assert_spd(res.covariance)
     assert np.all(_std(res.covariance)[:3] < VOXEL) and "covariance" in res.timings_ms
-    out = _result_dict(res)
+    out = _result_dict(res, bool(res.failed), res.reason)
     assert np.array_equal(np.asarray(out["covariance"]), res.covariance)
     assert C.as_ros(res.covariance) == [float(v) for v in res.covariance.ravel()]
     assert C.as_ros(None) == [float(v) for v in C.unobservable().ravel()]

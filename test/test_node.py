@@ -21,7 +21,8 @@ import yaml
 from deep_pe_ros.config import DEVICES, EVALUATORS, PRESETS, Config, ConfigError, preset
 from deep_pe_ros.geometry import invert, random_rotation, rre_deg, rte_m, transform_points
 from deep_pe_ros.ros import params as P
-from deep_pe_ros.ros.node import Entry, KeyedThrottle, Pairer, confidence_of
+from deep_pe_ros.ros.node import Entry, KeyedThrottle, Pairer
+from deep_pe_ros.structures import published_confidence as confidence_of
 
 LAMBDA = 0.065   # between the cc proxy of a good real pair (0.08-0.10) and of zero overlap (0.045)
 LAUNCH = rh.REPO / "launch_configs"
@@ -149,7 +150,7 @@ def test_params_file_keys_are_declared_parameters(name):
 
     rh.setup_ros_env()
     path = LAUNCH / name
-    values = yaml.safe_load(path.read_text())["register_node"]["ros__parameters"]
+    values = yaml.safe_load(path.read_text())["/**"]["ros__parameters"]
     ctx = rclpy.Context()
     # cc instead of the file's deep_pe so the check does not depend on shipped weights.
     rclpy.init(args=["register_node", "--ros-args", "--params-file", str(path), "-p", "evaluator:=cc"],
@@ -165,6 +166,30 @@ def test_params_file_keys_are_declared_parameters(name):
             if key != "evaluator":
                 assert node.get_parameter(key).value == value, key
         assert set(values) == {p.name for p in P.PARAMS}, "params file should list every parameter"
+    finally:
+        if node is not None:
+            node.destroy_node()
+        rclpy.shutdown(context=ctx)
+
+
+@pytest.mark.parametrize("remap", ["__ns:=/robot1", "__node:=register_map"])
+def test_shipped_params_files_reach_a_namespaced_or_renamed_node(remap):
+    """The shipped files are keyed ``/**``: a node keyed by its name alone silently drops the whole preset
+    when it is namespaced or renamed (ROS applies a file's keys by fully qualified node name).
+    """
+    import rclpy
+
+    rh.setup_ros_env()
+    ctx = rclpy.Context()
+    rclpy.init(args=["register_node", "--ros-args", "-r", remap, "--params-file", str(LAUNCH / "outdoor.yaml"),
+                     "-p", "evaluator:=cc"], context=ctx)
+    node = None
+    try:
+        from deep_pe_ros.ros.node import RegisterNode
+
+        node = RegisterNode(context=ctx)
+        assert node.get_fully_qualified_name() in ("/robot1/register_node", "/register_map")
+        assert node.get_parameter("config").value == "outdoor" and node.get_parameter("voxel_size").value == 0.3
     finally:
         if node is not None:
             node.destroy_node()

@@ -88,7 +88,7 @@ def test_preset_files_match_their_presets_where_both_set_a_value():
 
     for name in ("indoor", "outdoor", "object"):
         path = Path(__file__).resolve().parents[1] / "launch_configs" / f"{name}.yaml"
-        values = yaml.safe_load(path.read_text())["register_node"]["ros__parameters"]
+        values = yaml.safe_load(path.read_text())["/**"]["ros__parameters"]
         cfg = preset(values["config"])
         for key in ("max_correspondences", "features", "candidate_sources", "delta", "shortlist_prescore",
                     "shortlist_raw_top", "k", "blas_threads"):

@@ -147,7 +147,7 @@ from deep_pe_ros.ros import params as P
 from deep_pe_ros.ros import stamps
 from deep_pe_ros.ros.pointcloud2 import PointCloudError, read_xyz, to_pointcloud2
 from deep_pe_ros.startup import Phases
-from deep_pe_ros.structures import Cloud
+from deep_pe_ros.structures import Cloud, verdict
 
 USAGE = """usage: register_node [-h] [--ros-args -p NAME:=VALUE ... --params-file FILE ...]
 
@@ -271,27 +271,6 @@ class Pairer:
                 buf.remove(o)
             self.unpaired += len(stale)
         return best
-
-
-def confidence_of(res) -> float:
-    """Published confidence in [0, 1].
-
-    The evaluator's calibrated confidence when it has one (Deep-PE); otherwise a proxy: the inlier
-    fraction of the chosen, refined pose (share of putative correspondences within the inlier
-    threshold, ``Result.inlier_fraction``; the winner's correspondence count over all correspondences
-    when that is missing). 0 when no pose was chosen.
-    """
-    conf = getattr(res, "confidence", None)
-    if conf is not None and np.isfinite(conf):
-        return float(np.clip(conf, 0.0, 1.0))
-    best, n = int(getattr(res, "best", -1)), int(getattr(res, "num_correspondences", 0) or 0)
-    if best < 0 or n <= 0:
-        return 0.0
-    frac = getattr(res, "inlier_fraction", None)
-    if frac is None:
-        cc = getattr(res, "cc", None)
-        frac = float(cc[best]) / n if cc is not None and best < len(cc) else 0.0
-    return float(np.clip(frac, 0.0, 1.0)) if np.isfinite(frac) else 0.0
 
 
 @dataclass
@@ -783,9 +762,7 @@ class RegisterNode(Node):
             if hyp is not None:
                 self._publish_hypothesis(0.0)
             raise
-        conf = confidence_of(res)
-        failed = bool(res.failed) or conf < cfg.lambda_
-        reason = res.reason or (f"confidence {conf:.3f} < lambda {cfg.lambda_:g}" if failed else "")
+        conf, failed, reason = verdict(res, cfg.lambda_)
         if self._stop:        # closed while this pair was registered: its result goes nowhere
             return
         if not failed:

@@ -23,6 +23,7 @@ import numpy as np
 from ..clouds import SUFFIXES
 from ..config import Config, ConfigError, preset
 from ..ros import params as P  # the node's parameter table: imports no rclpy (test_cli checks)
+from ..structures import verdict
 
 EXIT_OK = 0
 EXIT_FAILED = 3          # registered, but the result is flagged as failed (the report is still printed)
@@ -430,7 +431,8 @@ def _run_register(args) -> int:
         if i:
             src, tgt = _load_cloud(job.src), _load_cloud(job.tgt)
         res = pipe.register(src, tgt)
-        any_failed |= bool(res.failed)
+        _, failed, reason = verdict(res, cfg.lambda_)      # the node's verdict (λ on the proxy too)
+        any_failed |= failed
         if not multi:
             prof.add("register", res.timings_ms["total"] / 1e3)
         if args.output:
@@ -440,7 +442,7 @@ def _run_register(args) -> int:
 
             T = np.asarray(res.transform, np.float64)
             save(args.aligned, np.asarray(src.points, np.float64) @ T[:3, :3].T + T[:3, 3])
-        out = _result_dict(res)
+        out = _result_dict(res, failed, reason)
         gt = gts.get(job.gt)
         if gt is not None:
             rre, rte = pose_errors(res.transform, gt)
@@ -460,19 +462,22 @@ def _run_register(args) -> int:
     return EXIT_FAILED if any_failed else EXIT_OK
 
 
-def _result_dict(res) -> dict:
-    """The ``--json`` object of one pair (without ground-truth errors)."""
+def _result_dict(res, failed: bool, reason: str) -> dict:
+    """The ``--json`` object of one pair (without ground-truth errors); ``failed`` / ``reason``: the node's
+    verdict (``structures.verdict``).
+    """
     out = {
         "transform": res.transform.tolist(),
         "confidence": res.confidence,
-        "failed": bool(res.failed),
+        "failed": failed,
         "evaluator": res.evaluator,
+        "inlier_fraction": float(res.inlier_fraction),
         "num_correspondences": int(res.num_correspondences),
         "num_candidates": int(len(res.candidates)),
         "timings_ms": {k: round(v, 2) for k, v in res.timings_ms.items()},
     }
-    if res.reason:
-        out["reason"] = res.reason
+    if reason:
+        out["reason"] = reason
     if res.visibility is not None:
         out["violation"] = res.visibility
     if res.raw_confidence is not None:
@@ -490,9 +495,11 @@ def _print_result(res, out: dict, with_gt: bool) -> None:
           f"candidates {len(res.candidates)}")
     print("transform (source -> target):")
     print(res.transform)
-    conf = "n/a (evaluator has none)" if res.confidence is None else f"{res.confidence:.3f}"
+    conf = (f"n/a (evaluator has none; inlier fraction {res.inlier_fraction:.3f} stands in for it)"
+            if res.confidence is None else f"{res.confidence:.3f}")
     print(f"confidence     {conf}")
-    print(f"failed         {res.failed}{'  (' + res.reason + ')' if res.reason else ''}")
+    reason = out.get("reason", "")
+    print(f"failed         {out['failed']}{'  (' + reason + ')' if reason else ''}")
     if res.visibility is not None:
         print(f"free-space violation of the chosen pose {100 * res.visibility:.2f} %")
     if with_gt:

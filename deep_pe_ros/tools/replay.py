@@ -25,6 +25,7 @@ import numpy as np
 
 from ..config import EVALUATORS, PRESETS, Config, preset
 from ..metrics import pose_errors, thresholds_for
+from ..structures import verdict
 from . import bags, parallel
 from .bags import START_NS, BagError, BagReader, IndexedPoses, PoseTrack, format_stamp
 
@@ -32,14 +33,6 @@ TARGET_MODES = ("previous", "keyframe-every")
 STAGES = ("features", "matching", "sc2pcr", "evaluation", "refine", "total")
 PathLike = Union[str, Path]
 EXIT_ERROR = 2                             # a bag that could not be (fully) replayed
-
-
-def confidence_proxy(res) -> float:
-    """The node's published confidence: the evaluator's, else the refined pose's inlier fraction."""
-    conf = res.confidence
-    if conf is None:
-        conf = res.inlier_fraction if res.best >= 0 else 0.0
-    return float(np.clip(conf, 0.0, 1.0)) if np.isfinite(conf) else 0.0
 
 
 # ============================================================================================= demo bags
@@ -821,9 +814,8 @@ def _register(pipe, cfg: Config, k: int, sref: CloudRef, tref: CloudRef, s, t, P
         except ValueError as exc:
             reason = str(exc).strip().splitlines()[0] if str(exc).strip() else "cannot register"
         else:
-            T, conf = res.transform, confidence_proxy(res)
-            failed = bool(res.failed) or conf < cfg.lambda_
-            reason = res.reason or (f"confidence {conf:.3f} < lambda {cfg.lambda_:g}" if failed else "")
+            T = res.transform
+            conf, failed, reason = verdict(res, cfg.lambda_)
             n_corr, n_cand, timings = int(res.num_correspondences), int(len(res.candidates)), res.timings_ms
     rre = rte = np.nan
     success: float = np.nan
