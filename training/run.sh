@@ -68,10 +68,13 @@ outdoor_sets() {
 }
 if want outdoor; then
   outdoor_sets
+  # deep-pe train builds candidates with the pair kind's preset: a rerun's 12 epochs here see the learned
+  # descriptor at N = 5000, where the shipped network's saw FPFH at N = 2500 (comparable, not the same bytes)
   $D train --data datasets/train_outdoor --val datasets/val_outdoor --out runs/outdoor_ft12.pt --epochs 12 \
       --workers 1 --threads 1 --cache runs/cache_outdoor --seed 0 --init deep_pe_ros/weights/deep_pe_indoor.pt --lr 3e-4
   # then 8 epochs more on streets and LiDAR revisits (5-30 m apart, any heading), with the preset's candidates
-  # (learned descriptor, N = 5000); val_revisit2 joins the street val set, val_revisit stays out (the `heads` check)
+  # (learned descriptor, N = 5000); val_revisit2 joins the street val set, val_revisit stays out (the `heads` check).
+  # The shipped file's meta.init reads deep_pe_ros/weights/deep_pe_outdoor.pt: the outdoor_ft12 network, shipped then.
   rm -rf runs/ft_rev && mkdir -p runs/ft_rev/train runs/ft_rev/val
   cp -al datasets/train_outdoor/outdoor datasets/train_outdoor/outdoor_none datasets/train_revisit/outdoor_revisit runs/ft_rev/train/
   cp -al datasets/val_outdoor/outdoor datasets/val_outdoor/outdoor_none datasets/val_revisit2/outdoor_revisit runs/ft_rev/val/
@@ -84,8 +87,8 @@ fi
 # The heads were fitted after the networks, on sets that replace or join the networks' folders: the indoor
 # train sets are regenerated smaller (150 lo / 100 hi; the generator removes the pairs of a larger earlier run),
 # and val/indoor_none and val_outdoor/outdoor_lo join folders no network was validated on. Rerunning `indoor` or
-# `comparisons` afterwards regenerates the networks' sets. The cue-set names (runs/cues/SPLIT_SET) are the
-# ones each head's `meta` records.
+# `comparisons` afterwards regenerates the networks' sets. The cue-set names (runs/cues/SPLIT_SET,
+# runs/cues5k/SPLIT_SET) are the ones each head's `meta` records.
 if want heads; then
   $G --kind indoor --split train --pairs 150 --seed 0 --bin lo --out datasets/train/indoor_lo
   $G --kind indoor --split train --pairs 100 --seed 10000 --bin hi --out datasets/train/indoor_hi
@@ -135,7 +138,8 @@ if want heads; then
      --cache runs/vis_rows/outdoor5k.jsonl datasets/val_outdoor/outdoor datasets/val_outdoor/outdoor_lo \
      datasets/val_outdoor/outdoor_none datasets/val_revisit2/outdoor_revisit
   # the fitted heads on their calibration cues (chosen candidate before refinement, λ = 0.5): a quick check
-  # before the full reports (bash benchmarks/run.sh real_dev trust_generated)
+  # before the full reports, every one that runs Deep-PE with the shipped heads
+  # (bash benchmarks/run.sh main outdoor_revisit trust_generated real_dev loop_closure sources features)
   K=".venv/bin/python training/check.py"
   $K --head deep_pe_ros/weights/deep_pe_indoor.trust.json $R/val_indoor_lo $R/val_indoor_hi $R/val_indoor_none
   $K --head deep_pe_ros/weights/deep_pe_indoor.object.trust.json $R/val_object_object_lo $R/val_object_object_hi
