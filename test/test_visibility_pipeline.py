@@ -105,7 +105,8 @@ def _cli(*args):
 def test_cli_fsv_with_pair_file_sensor_and_refusal_without(pairs):
     f = str(pairs["indoor"][3])
     T = load_pair(f)["T"]
-    out = _cli("register", f + ":src", f + ":tgt", "--evaluator", "fsv", "--json")
+    # λ 0: the node's λ on the inlier-fraction proxy stays out of this test of the free-space gate
+    out = _cli("register", f + ":src", f + ":tgt", "--evaluator", "fsv", "--json", "--lambda", "0")
     assert out.returncode == 0, out.stderr
     res = json.loads(out.stdout)
     assert np.allclose(np.array(res["transform"])[:3, 3], T[:3, 3], atol=0.3)
@@ -116,7 +117,7 @@ def test_cli_fsv_with_pair_file_sensor_and_refusal_without(pairs):
     assert bad.returncode == 2 and "sensor_model" in bad.stderr and "Traceback" not in bad.stderr
     cfg_sensor = _cli("register", f + ":src", f + ":tgt", "--evaluator", "fsv", "--json", "--sensor-model", "pinhole",
                       "--sensor-width", "160", "--sensor-height", "120", "--sensor-hfov-deg", "60",
-                      "--sensor-vfov-deg", "45", "--sensor-max-range", "4.5")
+                      "--sensor-vfov-deg", "45", "--sensor-max-range", "4.5", "--lambda", "0")
     assert cfg_sensor.returncode == 0, cfg_sensor.stderr
     assert json.loads(cfg_sensor.stdout)["violation"] == pytest.approx(res["violation"], abs=1e-6)
 
