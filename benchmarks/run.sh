@@ -2,7 +2,7 @@
 # The commands that regenerate the committed reports under benchmarks/ (index: benchmarks/README.md).
 # Run from the repo root after `make setup`:
 #   bash benchmarks/run.sh [data] [main] [outdoor_revisit] [trust_generated] [real_dev] [ablation] [visibility] [ray]
-#                          [loop_closure] [sources] [features] [shortlist]
+#                          [loop_closure] [sources] [features] [shortlist] [lidar_beams]
 # (no argument: all of them, in this order). The generated test sets (`data`) are made when missing.
 # `ablation` and `visibility` read comparison models from runs/: `bash training/run.sh comparisons` trains them.
 # `real_dev` reads the real pairs of ../shared/data/real/dev (outside the repo).
@@ -11,7 +11,7 @@
 set -euo pipefail
 cd "$(dirname "$0")/.."
 D=.venv/bin/deep-pe
-STEPS=${*:-data main outdoor_revisit trust_generated real_dev ablation visibility ray loop_closure sources features shortlist}
+STEPS=${*:-data main outdoor_revisit trust_generated real_dev ablation visibility ray loop_closure sources features shortlist lidar_beams}
 want() { [[ " $STEPS " == *" $1 "* ]]; }
 fresh() { if [ -n "${FRESH:-}" ]; then rm -f "$1/records.jsonl"; fi; }
 TEST="datasets/test/indoor_hi datasets/test/indoor_lo datasets/test/outdoor"
@@ -160,5 +160,17 @@ if want shortlist; then
     C=runs/cues_$f
     .venv/bin/python benchmarks/shortlist/analyze.py $C/val_indoor_lo $C/val_desc_object_lo $C/val_outdoor \
         $C/val_revisit_outdoor_revisit $C/real_dev --out benchmarks/shortlist/$f.md
+  done
+fi
+
+# --- lidar_beams: the outdoor preset (tuned on 64-beam scans) on 16- and 32-beam LiDARs: the test sets' own
+#     scenes and seeds (generated `outdoor` and `outdoor_revisit`) scanned with a VLP-16 and an HDL-32E layout --
+if want lidar_beams; then
+  for L in vlp16 hdl32; do
+    gen datasets/test_$L/outdoor --kind outdoor --split test --pairs 50 --seed 0 --lidar $L
+    gen datasets/test_$L/outdoor_revisit --kind outdoor --split test --pairs 60 --seed 50000 --bin revisit --lidar $L
+    fresh benchmarks/lidar_beams/$L
+    $D bench --data datasets/test_$L/outdoor datasets/test_$L/outdoor_revisit --evaluators cc,fs_tcd,deep_pe \
+        --peers ransac,kiss_matcher --deltas 0.4 --quiet --out benchmarks/lidar_beams/$L
   done
 fi

@@ -185,6 +185,34 @@ def test_cli_revisit_and_its_distance_option(tmp_path, capsys):
             run_cli(_parse(tmp_path, *extra))
 
 
+def test_cli_lidar_beam_layouts(tmp_path):
+    """--lidar vlp16 scans the same street with 16 beams over +-15 deg: the scans hold only those elevations
+    (the sensor record says so), fewer points than the default HDL-64E, and --lidar with revisit distances
+    works together; another kind refuses it.
+    """
+    from deep_pe_ros.tools.data.store import load_pair
+
+    elev = {}
+    for lidar in ("hdl64", "vlp16"):
+        out = tmp_path / lidar
+        assert run_cli(_parse(out, "--bin", "revisit", "--distance", "6,9", "--seed", str(SEED), "--lidar", lidar)) == 0
+        man = json.loads((out / "g" / "manifest.json").read_text())
+        assert man["params"]["revisit"]["distance"] == [6.0, 9.0]
+        p = load_pair(out / "g" / "pair_00000.npz")
+        src = p["src"].astype(np.float64)
+        elev[lidar] = (np.degrees(np.arcsin(src[:, 2] / np.linalg.norm(src, axis=1))), p["sensor"], len(src))
+    e16, s16, n16 = elev["vlp16"]
+    assert s16["v_res"] == 16 and s16["v_fov_deg"] == [-15.0, 15.0] and man["params"]["lidar"]["beams"] == 16
+    assert -15.5 < e16.min() and e16.max() < 15.5 and len(np.unique(np.round(e16))) <= 31
+    assert elev["hdl64"][1]["v_res"] == 64 and elev["hdl64"][0].min() < -20 and n16 < elev["hdl64"][2]
+    parser = argparse.ArgumentParser(prog="deep-pe")
+    add_cli(parser.add_subparsers(dest="command"))
+    args = parser.parse_args(["data", "generate", "--kind", "indoor", "--split", "val", "--pairs", "1", "--lidar",
+                              "vlp16", "--out", str(tmp_path / "i"), "--quiet"])
+    with pytest.raises(ValueError, match="lidar: only for --kind outdoor"):
+        run_cli(args)
+
+
 # --- the bench report's bins --------------------------------------------------------------------------------
 def _rec(name, distance, direction, ok):
     m = {"success": ok, "rre_deg": 1.0, "rte_m": 0.1, "confidence": 0.9 if ok else 0.2, "failed": not ok,

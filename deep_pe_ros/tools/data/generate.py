@@ -30,6 +30,7 @@ from .pairs import (
     outdoor_scene_pairs,
     revisit_scene_pairs,
 )
+from .sensors import LIDARS
 from .store import save_pair
 
 KINDS = ("indoor", "outdoor", "object")
@@ -199,6 +200,9 @@ def add_cli(subparsers) -> None:
                    "gives scans like the real dev set's, whose plate-free statues match far more features")
     g.add_argument("--distance", metavar="MIN,MAX", default=None,
                    help="--bin revisit: the sensors' distance range in metres (default 5,30)")
+    g.add_argument("--lidar", choices=tuple(LIDARS), default=None,
+                   help="outdoor pairs: the spinning LiDAR's beam layout: hdl64 (default, KITTI's), hdl32, vlp16 "
+                   "(16 beams, +-15 deg) or os128")
     g.add_argument("--quiet", action="store_true", help="no progress bar")
     p.set_defaults(func=run_cli)
 
@@ -214,10 +218,17 @@ def run_cli(args) -> int:
         if args.kind != "object":
             raise ValueError(f"{', '.join(knobs)}: only for --kind object")
         params = ObjectParams(**knobs)
+    outdoor = {}
     if getattr(args, "distance", None) is not None:
         if args.kind != "outdoor" or args.bin != "revisit":
             raise ValueError("distance: only for --kind outdoor --bin revisit")
-        params = OutdoorParams(revisit=RevisitParams(distance=_min_max(args.distance, "distance")))
+        outdoor["revisit"] = RevisitParams(distance=_min_max(args.distance, "distance"))
+    if getattr(args, "lidar", None) is not None:
+        if args.kind != "outdoor":
+            raise ValueError("lidar: only for --kind outdoor")
+        outdoor["lidar"] = LIDARS[args.lidar]
+    if outdoor:
+        params = OutdoorParams(**outdoor)
     out = generate(args.kind, args.split, args.pairs, args.seed, args.out, bin=args.bin,
                    progress=not args.quiet, overlap_min=args.overlap_min, overlap_max=args.overlap_max,
                    pairs_per_scene=args.pairs_per_scene, params=params)

@@ -157,5 +157,15 @@ class SpinningLidar:
         return d
 
 
+# Beam layouts of common spinning LiDARs (datasheet vertical field of view, beams, horizontal step at 10 Hz;
+# the HDL-64E step is the generator's long-standing 0.35 deg, KITTI-like after its 0.1 m downsampling).
+LIDARS = {
+    "hdl64": SpinningLidar(),
+    "hdl32": SpinningLidar(v_fov_deg=(-30.67, 10.67), beams=32, h_res_deg=0.16, max_range=100.0),
+    "vlp16": SpinningLidar(v_fov_deg=(-15.0, 15.0), beams=16, h_res_deg=0.2, max_range=100.0),
+    "os128": SpinningLidar(v_fov_deg=(-22.5, 22.5), beams=128, h_res_deg=360.0 / 1024, max_range=120.0),
+}
+
+
 def sensor_json(d: dict) -> str:
     return json.dumps(d, sort_keys=True)
