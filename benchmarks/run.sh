@@ -163,10 +163,10 @@ if want shortlist; then
   done
 fi
 
-# --- lidar_beams: the outdoor preset (tuned on 64-beam scans) on 16- and 32-beam LiDARs: the test sets' own
-#     scenes and seeds (generated `outdoor` and `outdoor_revisit`) scanned with a VLP-16 and an HDL-32E layout --
+# --- lidar_beams: the outdoor preset (tuned on 64-beam scans) on 16-, 32- and 128-beam LiDARs: the test sets'
+#     seeds (generated `outdoor` and `outdoor_revisit`) scanned with a VLP-16, an HDL-32E and an OS1-128 layout --
 if want lidar_beams; then
-  for L in vlp16 hdl32; do
+  for L in vlp16 hdl32 os128; do
     gen datasets/test_$L/outdoor --kind outdoor --split test --pairs 50 --seed 0 --lidar $L
     gen datasets/test_$L/outdoor_revisit --kind outdoor --split test --pairs 60 --seed 50000 --bin revisit --lidar $L
     fresh benchmarks/lidar_beams/$L
