@@ -103,16 +103,19 @@ def test_sensor_height_is_realistic(revisits):
 
 
 def _generate_commands():
-    """(file, split, seed, pairs, bin) of every `data generate --kind outdoor` in the two run.sh files."""
+    """(file, split, seed, pairs, bin, out, lidar) of every `data generate --kind outdoor` in the two run.sh
+    files.
+    """
     out = []
     for f in ("benchmarks/run.sh", "training/run.sh"):
         for line in (REPO / f).read_text().splitlines():
             if "--kind outdoor" not in line or line.lstrip().startswith("#"):
                 continue
-            opt = dict(re.findall(r"--(split|seed|pairs|bin|out) (\S+)", line))
+            opt = dict(re.findall(r"--(split|seed|pairs|bin|out|lidar) (\S+)", line))
             gen = re.match(r"\s*gen (\S+)", line)            # benchmarks/run.sh: gen OUT ARGS...
             opt.setdefault("out", gen.group(1) if gen else "")
-            out.append((f, opt["split"], int(opt["seed"]), int(opt["pairs"]), opt.get("bin", "any"), opt["out"]))
+            out.append((f, opt["split"], int(opt["seed"]), int(opt["pairs"]), opt.get("bin", "any"), opt["out"],
+                        opt.get("lidar", "hdl64")))
     return out
 
 
@@ -135,8 +138,11 @@ def test_revisit_sets_use_seeds_disjoint_from_training_and_each_other():
             assert r.start >= train.stop                  # a val or test revisit is never on a training street
         for other in cmds:
             if other[5] != c[5] and other[1] == c[1]:     # another outdoor set of the same split
+                if other[1:5] == c[1:5] and other[6] != c[6]:
+                    continue    # the same set scanned with another LiDAR layout (benchmarks/lidar_beams)
                 o = scenes(other)
                 assert r.stop <= o.start or o.stop <= r.start, (c, other)
+    assert any(c[6] != "hdl64" for c in cmds)             # the layout study's sets are among the parsed ones
 
 
 @pytest.mark.parametrize("kwargs,match", [
