@@ -21,7 +21,7 @@ from . import features as feat
 from .clouds import clean
 from .config import Config, evaluator_identity, preset
 from .evaluators import Evaluator, PairContext, correspondence_count, get_evaluator
-from .structures import Candidates, Cloud, Features, Result
+from .structures import Candidates, Cloud, Features, Result, below_lambda
 
 CloudLike = Union[Cloud, np.ndarray]
 WARMUP_POINTS = 300           # per cloud of the warm-up pair: ~200 correspondences, ~40 candidates
@@ -279,7 +279,7 @@ def _select(prep: Prepared, evaluator: Evaluator, cfg: Config) -> Result:
     if after is not None:
         conf = after[k]
         if conf < cfg.lambda_:
-            reason = f"confidence {conf:.3f} below lambda {cfg.lambda_:.3f}"
+            reason = below_lambda(conf, cfg.lambda_)
     reason = reason or (gates[0] if gates else "")
     failed = bool(reason)
     return Result(transform=T, confidence=conf, failed=failed, evaluator=evaluator.name,

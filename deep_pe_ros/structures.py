@@ -167,6 +167,11 @@ class Result:
         return float(self.confidences[hit[0]])
 
 
+def below_lambda(conf: float, lam: float) -> str:
+    """The failure reason of a confidence under λ: one wording for the pipeline and every front end."""
+    return f"confidence {conf:.3f} below lambda {lam:.3f}"
+
+
 def published_confidence(res: Result) -> float:
     """The confidence the node publishes, in [0, 1]: the evaluator's calibrated one when it has one
     (Deep-PE); otherwise a proxy, the inlier fraction of the chosen, refined pose (the winner's
@@ -194,5 +199,5 @@ def verdict(res: Result, lam: float) -> tuple:
     """
     conf = published_confidence(res)
     failed = bool(res.failed) or conf < lam
-    reason = res.reason or (f"confidence {conf:.3f} below lambda {lam:.3f}" if failed else "")
+    reason = res.reason or (below_lambda(conf, lam) if failed else "")
     return conf, failed, reason
